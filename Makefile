@@ -1,0 +1,62 @@
+# rp2build: two commands set everything up on a fresh machine: `make dataset` and `make test`.
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.rp2build-installed
+MINI := build/mini
+MINI_INPUT := $(MINI)/waymo_v2
+MINI_OUT := $(MINI)/dataset
+
+.PHONY: help setup dataset test lint bench clean distclean libusb
+
+help:
+	@echo "make dataset   set up .venv if missing, build the synthetic mini dataset end to end, verify it"
+	@echo "make test      set up .venv if missing, run the test suite"
+	@echo "make lint      ruff check"
+	@echo "make bench     benchmarks (make bench is not built yet)"
+	@echo "make clean     remove build outputs; make distclean also removes .venv"
+
+setup: $(STAMP)
+
+# open3d needs Debian's libusb-1.0-0 at import time.
+libusb:
+	@if ! /sbin/ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing Debian's libusb-1.0-0 (needed by open3d)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	  else \
+	    echo "open3d needs libusb-1.0-0: run 'sudo apt-get install libusb-1.0-0' and retry" >&2; exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory libusb
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --disable-pip-version-check -e '.[dev,train]'
+	@touch $(STAMP)
+
+$(MINI_INPUT)/_DONE.json: $(STAMP) $(wildcard rp2build/sources/synthetic/*.py)
+	rm -rf $(MINI_INPUT)
+	$(BIN)/rp2build synth --preset mini --out $(MINI_INPUT)
+	@echo '{}' > $@
+
+dataset: $(MINI_INPUT)/_DONE.json
+	$(BIN)/rp2build run --input $(MINI_INPUT) --out $(MINI_OUT) --config pipelines/mini.toml
+	$(BIN)/rp2build verify $(MINI_OUT)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+bench: $(STAMP)
+	@echo "make bench: not built yet (issue 6: bounded memory, workers, codec-floor benchmark)"
+
+clean:
+	rm -rf build .pytest_cache .ruff_cache
+	find . -name __pycache__ -type d -prune -not -path './$(VENV)/*' -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV) *.egg-info

@@ -1,0 +1,5 @@
+import sys
+
+from rp2build.cli import main
+
+sys.exit(main())

@@ -1,0 +1,208 @@
+"""The ``rp2build`` command line: a thin dispatcher from options and pipeline files to ``run(config)``.
+
+Each command names its config dataclass and its ``run`` by module path; only the invoked command's modules
+are imported, so ``rp2build --help`` stays fast. Options are generated from the dataclass fields (``--field-name``),
+and override the command's table of the ``--config`` pipeline file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import sys
+import typing
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from rp2build import __version__
+from rp2build.errors import ConfigError, Rp2Error
+
+
+@dataclass(frozen=True)
+class Command:
+    help: str
+    config: str  # "module:Class"
+    run: str  # "module:function"
+    section: str | None = None  # table of the pipeline file, None: no --config
+    positional: tuple[str, ...] = ()
+
+
+COMMANDS: dict[str, Command] = {
+    "synth": Command(
+        "write a synthetic drive in the exact Waymo v2 layout (with its truth), for tests and demos",
+        "rp2build.sources.synthetic:SynthConfig",
+        "rp2build.sources.synthetic:run",
+    ),
+    "extract": Command(
+        "per segment: poses, calibration, the JPEGs of the planned pairs, LiDAR points, stats",
+        "rp2build.config:ExtractConfig",
+        "rp2build.stages.extract:run",
+        "extract",
+    ),
+    "fit-planes": Command(
+        "per frame: the road plane in world (RANSAC + least squares on LiDAR road points)",
+        "rp2build.config:FitPlanesConfig",
+        "rp2build.stages.fit_planes:run",
+        "fit_planes",
+    ),
+    "build-samples": Command(
+        "the samples: undistorted image pairs, homography, warped source, sparse depth/height/gamma, shards",
+        "rp2build.config:BuildSamplesConfig",
+        "rp2build.stages.build_samples:run",
+        "build_samples",
+    ),
+    "make-splits": Command(
+        "train/val and per-scene manifests, scenes per segment, dataset.json",
+        "rp2build.config:MakeSplitsConfig",
+        "rp2build.stages.make_splits:run",
+        "make_splits",
+    ),
+    "run": Command(
+        "all four stages in order (extract, fit-planes, build-samples, make-splits)",
+        "rp2build.stages.pipeline:RunConfig",
+        "rp2build.stages.pipeline:run",
+        positional=(),
+    ),
+    "verify": Command(
+        "check a built dataset against the schema and the geometry identities; non-zero exit on failure",
+        "rp2build.config:VerifyConfig",
+        "rp2build.stages.verify:run",
+        "verify",
+        positional=("out",),
+    ),
+}
+
+
+def _load(ref: str) -> Any:
+    module, _, name = ref.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _flat_fields(cls: type) -> list[tuple[tuple[str, ...], dataclasses.Field, Any]]:
+    """(path, field, type) of every leaf field; nested config dataclasses are flattened by field name."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out += [((f.name, *p), ff, t) for p, ff, t in _flat_fields(tp)]
+        else:
+            out.append(((f.name,), f, tp))
+    return out
+
+
+def _argparse_kwargs(tp: Any) -> dict[str, Any]:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union,) or str(origin) == "<class 'types.UnionType'>":
+        tp = next(a for a in typing.get_args(tp) if a is not type(None))
+        origin = typing.get_origin(tp)
+    if tp is bool:
+        return {"action": argparse.BooleanOptionalAction}
+    if origin is Literal:
+        return {"choices": list(typing.get_args(tp))}
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return {"nargs": "*", "type": args[0]}
+        return {"nargs": len(args), "type": args[0]}
+    return {"type": tp}
+
+
+def _build_parser(name: str, cmd: Command) -> tuple[argparse.ArgumentParser, type]:
+    cls = _load(cmd.config)
+    parser = argparse.ArgumentParser(prog=f"rp2build {name}", description=cmd.help)
+    if cmd.section is not None:
+        parser.add_argument(
+            "--config", metavar="FILE", help="pipeline TOML file whose table supplies defaults for these options"
+        )
+    seen: set[str] = set()
+    for path, f, tp in _flat_fields(cls):
+        leaf = path[-1]
+        if leaf in seen:
+            raise ConfigError(f"{cls.__name__}: option --{leaf} is ambiguous")
+        seen.add(leaf)
+        help_text = f.metadata.get("help", "")
+        if f.default is not dataclasses.MISSING:
+            help_text += f" (default: {f.default!r})"
+        kwargs = _argparse_kwargs(tp)
+        if leaf in cmd.positional:
+            parser.add_argument(leaf, help=help_text, **{k: v for k, v in kwargs.items() if k != "action"})
+        else:
+            parser.add_argument(f"--{leaf.replace('_', '-')}", dest=leaf, default=None, help=help_text, **kwargs)
+    return parser, cls
+
+
+def _nest(cls: type, flat: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for path, _f, _tp in _flat_fields(cls):
+        if path[-1] in flat:
+            d = out
+            for p in path[:-1]:
+                d = d.setdefault(p, {})
+            d[path[-1]] = flat[path[-1]]
+    return out
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def config_from_argv(name: str, argv: Sequence[str]) -> Any:
+    """Parse one command's options (and its ``--config`` table) into its config dataclass."""
+    from rp2build.config import build_config, load_pipeline
+
+    cmd = COMMANDS[name]
+    parser, cls = _build_parser(name, cmd)
+    ns = vars(parser.parse_args(list(argv)))
+    values: dict[str, Any] = {}
+    if cmd.section is not None:
+        pipeline = load_pipeline(ns.pop("config", None))
+        values = dict(pipeline.get(cmd.section, {}))
+        for f in dataclasses.fields(cls):  # shared tables ([sampling], [scenes]) fill nested configs
+            if f.name in pipeline and f.name not in values and isinstance(pipeline[f.name], dict):
+                values[f.name] = pipeline[f.name]
+    flat = {k: (tuple(v) if isinstance(v, list) else v) for k, v in ns.items() if v is not None}
+    return build_config(cls, _merge(values, _nest(cls, flat)))
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rp2build",
+        description="Build road planar-parallax datasets (RP2-Waymo) from Waymo Open Dataset v2 logs.",
+        epilog="Run 'rp2build COMMAND --help' for the options of a command.",
+    )
+    parser.add_argument("--version", action="version", version=f"rp2build {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, cmd in COMMANDS.items():
+        sub.add_parser(name, help=cmd.help, add_help=False)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        parser = _top_parser()
+        parser.parse_args(argv)  # --help, --version, or an error for an unknown command
+        parser.print_help()
+        return 2
+    name, rest = argv[0], argv[1:]
+    try:
+        config = config_from_argv(name, rest)
+        result = _load(COMMANDS[name].run)(config)
+    except Rp2Error as exc:
+        print(f"rp2build {name}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"rp2build {name}: interrupted", file=sys.stderr)
+        return 130
+    return int(result) if isinstance(result, int) and not isinstance(result, bool) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,214 @@
+"""Typed configs of every stage, loaded from ``pipelines/*.toml`` (stdlib ``tomllib``) and the command line.
+
+One stage = one frozen dataclass here + one ``run(config)`` in ``rp2build.stages``. A pipeline file has one
+table per stage (``[extract]``, ``[fit_planes]``, ...) plus ``[sampling]``, the pair plan that ``extract`` and
+``build_samples`` share. Unknown keys and wrong types are errors, never ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from rp2build.errors import ConfigError
+
+#: The paper's settings; ``pipelines/mini.toml`` is the CI-sized one.
+DEFAULT_PIPELINE = Path(__file__).resolve().parent.parent / "pipelines" / "rp2_waymo.toml"
+
+
+def _f(default: Any, help: str, **kw: Any) -> Any:  # noqa: A002 - argparse's word
+    if isinstance(default, list | dict):
+        raise TypeError("use tuples for sequence defaults")
+    return field(default=default, metadata={"help": help, **kw})
+
+
+def _req(help: str) -> Any:  # noqa: A002
+    return field(metadata={"help": help})
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Which (target, source) pairs become samples. Shared by ``extract`` (what to keep) and ``build_samples``.
+
+    Convention: the source of target frame index ``t`` is frame ``t - source_offset`` of the same camera
+    (frames sorted by timestamp), so ``source_offset = 1`` is the paper's ``s = t - 1``.
+    """
+
+    source_offset: int = _f(1, "source frame = target frame index minus this (1: s = t - 1; negative: a later frame)")
+    pairs_training: int = _f(16, "pairs per segment of the training split, evenly spaced; 0 keeps every pair")
+    pairs_validation: int = _f(7, "pairs per segment of the validation split (and testing); 0 keeps every pair")
+    min_baseline_m: float = _f(0.2, "skip pairs whose camera centres are closer than this (metres)")
+    cameras: tuple[int, ...] = _f((1,), "Waymo CameraName ids (FRONT=1 ... SIDE_RIGHT=5); each its own samples")
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    """``rp2build extract``: per segment, what the later stages need, compact, one folder per segment."""
+
+    input: str = _req("Waymo v2 root (<root>/<split>/<component>/<segment>.parquet); a local path or a URI")
+    out: str = _req("output folder of the build")
+    splits: tuple[str, ...] = _f(("training", "validation"), "Waymo split folders to read")
+    segments: tuple[str, ...] = _f((), "only these segment names (default: all)")
+    lasers: tuple[int, ...] = _f((1,), "Waymo LaserName ids to read (TOP=1; the others are optional)")
+    sampling: SamplingConfig = field(default_factory=SamplingConfig, metadata={"help": "the pair plan"})
+
+
+@dataclass(frozen=True)
+class FitPlanesConfig:
+    """``rp2build fit-planes``: the road plane in ``world`` of every frame a sample leans on."""
+
+    out: str = _req("output folder of the build")
+    ahead_m: tuple[float, float] = _f((3.0, 40.0), "region of road points, metres ahead of the camera (min, max)")
+    lateral_m: float = _f(10.0, "region of road points, metres either side of the camera")
+    road_classes: tuple[int, ...] = _f((18, 19), "LiDAR semantic classes fitted in labelled frames (road, lane marker)")
+    ransac_distance_m: float = _f(0.05, "RANSAC inlier distance (metres)")
+    ransac_iterations: int = _f(1000, "RANSAC iterations")
+    max_points: int = _f(40000, "at most this many candidate points go to RANSAC (seeded subsample)")
+    prior_band_m: float = _f(0.25, "unlabelled frames: candidates are points this close to the prior plane")
+    min_inliers: int = _f(200, "a fit with fewer inliers fails")
+    max_tilt_deg: float = _f(8.0, "a fit whose normal is further than this from the vehicle's up axis fails")
+    max_height_error_m: float = _f(0.3, "a fit whose camera height differs more than this from the mounting fails")
+    seed: int = _f(0, "seed of the RANSAC sampling (open3d) and of the subsample")
+
+
+@dataclass(frozen=True)
+class SceneRulesConfig:
+    """The scene of a segment, first rule that holds: night, highway, city, else suburb.
+
+    Shared by ``build_samples`` (the ``scene`` column) and ``make_splits`` (the manifests).
+    """
+
+    night_time_of_day: tuple[str, ...] = _f(("Night",), "time_of_day values that make a segment 'night'")
+    highway_min_speed_mps: float = _f(15.0, "'highway' when the segment's median speed is at least this")
+    city_locations: tuple[str, ...] = _f(("location_sf",), "locations that make a segment 'city'")
+    city_min_pedestrians: float = _f(5.0, "'city' when the stats show on average this many pedestrians a frame")
+
+
+@dataclass(frozen=True)
+class BuildSamplesConfig:
+    """``rp2build build-samples``: the sample rows of ``SAMPLES.md``, sharded Parquet (and NPZ)."""
+
+    out: str = _req("output folder of the build")
+    crop: tuple[int, int, int, int] = _f((0, 256, 1920, 1024), "crop of the undistorted image: x0, y0, width, height")
+    resize: tuple[int, int] = _f((960, 512), "size of the stored images after the crop: width, height")
+    interpolation: Literal["lanczos", "linear", "area"] = _f("lanczos", "resampling filter of the resize")
+    image_format: Literal["png", "jpeg"] = _f("png", "encoding of the stored images (png is lossless)")
+    plane: Literal["lidar", "prior"] = _f("lidar", "lidar: fitted road plane; prior: camera mounting only, no LiDAR")
+    npz: bool = _f(False, "also write one .npz per sample with dense float32 maps (NaN where no ground truth)")
+    row_group_mb: int = _f(64, "target size of a Parquet row group (MB)")
+    visibility_window_px: int = _f(5, "z-buffer visibility test: neighbourhood (pixels) of the occlusion check")
+    visibility_margin: float = _f(0.05, "drop a point farther than (1 + margin) x the nearest depth around it")
+    scenes: SceneRulesConfig = field(default_factory=SceneRulesConfig, metadata={"help": "scene rules"})
+
+
+@dataclass(frozen=True)
+class MakeSplitsConfig:
+    """``rp2build make-splits``: train / val manifests, the scene of every segment, ``dataset.json``."""
+
+    out: str = _req("output folder of the build")
+    scenes: SceneRulesConfig = field(default_factory=SceneRulesConfig, metadata={"help": "scene rules"})
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """``rp2build verify``: the output against the schema and the identities of ``GEOMETRY.md``."""
+
+    out: str = _req("output folder of the build")
+    homography_tol_px: float = _f(1e-6, "stored H against K, R, T and plane: max pixel error on road points")
+    gamma_rel_tol: float = _f(1e-5, "depth and height back from gamma against the stored values (relative)")
+    min_warp_gain: float = _f(1.2, "road_error_unwarped / road_error_warped must be at least this on average")
+
+
+def _toml(path: str | Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file {path}: not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path}: {exc}") from exc
+
+
+def load_pipeline(path: str | Path | None = None) -> dict[str, Any]:
+    """The tables of a pipeline TOML file (default ``pipelines/rp2_waymo.toml``) as plain dicts."""
+    return _toml(path or DEFAULT_PIPELINE)
+
+
+def _convert(name: str, tp: Any, value: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{name}: expected a table, got {value!r}")
+        return build_config(tp, value, where=name)
+    if origin is Literal:
+        if value not in typing.get_args(tp):
+            raise ConfigError(f"{name}: expected one of {list(typing.get_args(tp))}, got {value!r}")
+        return value
+    if origin in (types.UnionType, typing.Union):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _convert(name, args[0], value)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if isinstance(value, str | bytes) or not isinstance(value, list | tuple):
+            value = [value]
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(f"{name}[{i}]", args[0], v) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{name}: expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(f"{name}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{name}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{name}: unsupported config type {tp!r}")
+
+
+def build_config(cls: type, values: dict[str, Any], *, where: str | None = None) -> Any:
+    """A config dataclass from a mapping, with type checks; unknown keys and missing required keys raise."""
+    where = where or cls.__name__
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ConfigError(f"[{where}]: unknown key(s) {unknown}; known: {sorted(fields)}")
+    kwargs = {}
+    for name, f in fields.items():
+        if name in values:
+            kwargs[name] = _convert(f"[{where}].{name}", hints[name], values[name])
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"[{where}]: missing required key {name!r}")
+    return cls(**kwargs)
+
+
+def config_as_dict(config: Any) -> dict[str, Any]:
+    """A config as JSON-ready plain data (tuples become lists), for ``dataset.json``."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, tuple | list):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(dataclasses.asdict(config))

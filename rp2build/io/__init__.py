@@ -1,0 +1,1 @@
+"""Writers at the edge: atomic files, completion markers, shards and manifests."""
