@@ -55,6 +55,12 @@ class ExtractConfig:
     splits: tuple[str, ...] = _f(("training", "validation"), "Waymo split folders to read")
     segments: tuple[str, ...] = _f((), "only these segment names (default: all)")
     lasers: tuple[int, ...] = _f((1,), "Waymo LaserName ids to read (TOP=1; the others are optional)")
+    ground_classes: tuple[int, ...] = _f(
+        (17, 18, 19, 20, 21, 22), "LiDAR classes kept even outside every camera (curb, road, lane marker, ground)"
+    )
+    visibility_margin_px: float = _f(
+        16.0, "keep LiDAR points projecting up to this far outside a planned camera's raw image (pixels)"
+    )
     sampling: SamplingConfig = field(default_factory=SamplingConfig, metadata={"help": "the pair plan"})
 
 
@@ -70,6 +76,7 @@ class FitPlanesConfig:
     ransac_iterations: int = _f(1000, "RANSAC iterations")
     max_points: int = _f(40000, "at most this many candidate points go to RANSAC (seeded subsample)")
     prior_band_m: float = _f(0.25, "unlabelled frames: candidates are points this close to the prior plane")
+    prior_refits: int = _f(1, "unlabelled frames: re-select the band around the new plane and refit this often")
     min_inliers: int = _f(200, "a fit with fewer inliers fails")
     max_tilt_deg: float = _f(8.0, "a fit whose normal is further than this from the vehicle's up axis fails")
     max_height_error_m: float = _f(0.3, "a fit whose camera height differs more than this from the mounting fails")

@@ -50,6 +50,14 @@ class Plane:
         object.__setattr__(self, "normal", _unit_normal("normal", self.normal))
         object.__setattr__(self, "offset_m", _finite_float("offset_m", self.offset_m))
 
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Plane):
+            return NotImplemented
+        return self.offset_m == other.offset_m and np.array_equal(self.normal, other.normal)
+
+    def __hash__(self) -> int:
+        return hash((self.normal.tobytes(), self.offset_m))
+
     def height_of(self, points_world: object) -> np.ndarray:
         """Heights ``m · X - e`` (metres, positive above the road) of (N, 3) float64 ``world`` points -> (N,)."""
         pts = as_array("points_world", points_world, (None, 3), finite=False)
@@ -71,6 +79,14 @@ class CameraPlane:
     def __post_init__(self) -> None:
         object.__setattr__(self, "normal", _unit_normal("normal", self.normal))
         object.__setattr__(self, "height_m", _finite_float("height_m", self.height_m))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, CameraPlane):
+            return NotImplemented
+        return self.height_m == other.height_m and np.array_equal(self.normal, other.normal)
+
+    def __hash__(self) -> int:
+        return hash((self.normal.tobytes(), self.height_m))
 
     def height_of(self, points_optical: object) -> np.ndarray:
         """Heights ``d - n · X`` (metres, positive above the road) of (N, 3) float64 ``optical`` points -> (N,)."""

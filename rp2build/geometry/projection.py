@@ -32,7 +32,7 @@ def pixel_of(u_px: object, v_px: object) -> tuple[np.ndarray, np.ndarray]:
     return np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SparseProjection:
     """Points kept by :func:`project_sparse`, ordered by pixel (row-major: ``row * width + col``).
 

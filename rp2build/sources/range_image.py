@@ -18,9 +18,7 @@ from rp2build.geometry.checks import as_array
 from rp2build.geometry.frames import rotation_from_rpy
 
 
-def beam_inclinations(
-    height: int, min_rad: float, max_rad: float, values_rad: np.ndarray | None = None
-) -> np.ndarray:
+def beam_inclinations(height: int, min_rad: float, max_rad: float, values_rad: np.ndarray | None = None) -> np.ndarray:
     """Inclination of each range-image row, row 0 the highest beam.
 
     Args:
