@@ -77,10 +77,14 @@ class FitPlanesConfig:
     max_points: int = _f(40000, "at most this many candidate points go to RANSAC (seeded subsample)")
     prior_band_m: float = _f(0.25, "unlabelled frames: candidates are points this close to the prior plane")
     prior_refits: int = _f(1, "unlabelled frames: re-select the band around the new plane and refit this often")
+    prior_ransac_distance_m: float = _f(
+        0.03, "unlabelled frames: RANSAC inlier distance (tighter: a wide one tilts onto curbs and verges)"
+    )
     min_inliers: int = _f(200, "a fit with fewer inliers fails")
     max_tilt_deg: float = _f(8.0, "a fit whose normal is further than this from the vehicle's up axis fails")
     max_height_error_m: float = _f(0.3, "a fit whose camera height differs more than this from the mounting fails")
     seed: int = _f(0, "seed of the RANSAC sampling (open3d) and of the subsample")
+    segments: tuple[str, ...] = _f((), "only these segment names (default: every extracted segment)")
 
 
 @dataclass(frozen=True)
@@ -108,8 +112,22 @@ class BuildSamplesConfig:
     plane: Literal["lidar", "prior"] = _f("lidar", "lidar: fitted road plane; prior: camera mounting only, no LiDAR")
     npz: bool = _f(False, "also write one .npz per sample with dense float32 maps (NaN where no ground truth)")
     row_group_mb: int = _f(64, "target size of a Parquet row group (MB)")
-    visibility_window_px: int = _f(5, "z-buffer visibility test: neighbourhood (pixels) of the occlusion check")
-    visibility_margin: float = _f(0.05, "drop a point farther than (1 + margin) x the nearest depth around it")
+    visibility_window_px: int = _f(
+        3, "visibility test: smallest footprint (pixels, odd) a LiDAR point covers in the occlusion check"
+    )
+    visibility_margin: float = _f(0.05, "drop a point farther than (1 + margin) x the nearest depth covering it")
+    visibility_footprint: float = _f(
+        0.5, "visibility test: half-size of a point's footprint, as a fraction of its LiDAR neighbour spacing"
+    )
+    visibility_edge_footprint: float = _f(
+        1.0, "visibility test: upward reach of the footprint of points standing on something (object tops)"
+    )
+    visibility_object_height_m: float = _f(0.3, "visibility test: points this high above the road are objects")
+    visibility_max_half_px: int = _f(16, "visibility test: cap of a footprint's extent (pixels)")
+    lidar_columns: int = _f(2650, "azimuth samples per LiDAR turn (TOP: 2650), for the footprint of a point")
+    png_compression: int = _f(1, "PNG compression level of the stored images (0-9; 1 is fast, all are lossless)")
+    jpeg_quality: int = _f(95, "JPEG quality of the stored images when image_format = jpeg")
+    segments: tuple[str, ...] = _f((), "only these segment names (default: every extracted segment)")
     scenes: SceneRulesConfig = field(default_factory=SceneRulesConfig, metadata={"help": "scene rules"})
 
 
@@ -129,6 +147,12 @@ class VerifyConfig:
     homography_tol_px: float = _f(1e-6, "stored H against K, R, T and plane: max pixel error on road points")
     gamma_rel_tol: float = _f(1e-5, "depth and height back from gamma against the stored values (relative)")
     min_warp_gain: float = _f(1.2, "road_error_unwarped / road_error_warped must be at least this on average")
+    warp_sample_tol: float = _f(0.02, "per sample: road_error_warped may exceed road_error_unwarped by this much")
+    plane_tol: float = _f(1e-9, "n_t = R n_s and d_t = d_s + n_t . T: max error (unit vector entries, metres)")
+    flow_tol_px: float = _f(1e-3, "residual flow: |p_t + u_res(gamma) - H p_s| max over ground-truth points (px)")
+    image_tol: float = _f(0.01, "stored warped image against the source warped by the stored H: mean |diff| (0..1)")
+    check_images: bool = _f(True, "decode the images: sizes, and the warped image against the stored H")
+    max_failures: int = _f(20, "print at most this many failures (all are counted)")
 
 
 def _toml(path: str | Path) -> dict[str, Any]:

@@ -1,0 +1,198 @@
+"""The sampling plan: which (target, source) frame pairs of a segment become samples.
+
+Shared by ``extract`` (which keeps only what the plan needs) and ``build_samples`` (which reads the plan back
+from ``segment.json``). Computed from camera-time poses alone, so no image byte is read to make it.
+
+Convention: frames are indexed in timestamp order; the source of target index ``t`` is index
+``t - source_offset`` of the same camera (``source_offset = 1``: the paper's ``s = t - 1``). The camera centre
+of a frame is the translation of ``world_from_vehicle @ vehicle_from_cam``, with the camera image's own pose
+(``camera_image`` ``pose.transform``), not the frame's ``vehicle_pose``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rp2build.config import SamplingConfig
+from rp2build.errors import ShapeError
+from rp2build.geometry.checks import as_array
+
+#: Skip reasons of the plan, counted per candidate pair.
+INVALID_POSE = "invalid_pose"
+TOO_LITTLE_BASELINE = "too_little_baseline"
+NO_LIDAR = "no_lidar"
+
+
+@dataclass(frozen=True, order=True)
+class Pair:
+    """One planned sample: a target frame and its source frame, seen by one camera.
+
+    Attributes:
+        camera: Waymo CameraName id.
+        target_us, source_us: ``key.frame_timestamp_micros`` of the target and source frames.
+    """
+
+    camera: int
+    target_us: int
+    source_us: int
+
+    def as_list(self) -> list[int]:
+        return [self.camera, self.target_us, self.source_us]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The pairs chosen for a segment and the candidates left out, counted per reason.
+
+    Attributes:
+        pairs: chosen pairs, sorted by (camera, target_us).
+        skipped: ``reason -> count`` of candidate pairs that could not be used (``invalid_pose``,
+            ``too_little_baseline``, and any reason the caller gave for unusable targets, e.g. ``no_lidar``).
+            Candidates that were valid but not chosen by the even spacing are not counted.
+        candidates: number of candidate pairs (every target index with a source index inside the segment).
+    """
+
+    pairs: list[Pair] = field(default_factory=list)
+    skipped: dict[str, int] = field(default_factory=dict)
+    candidates: int = 0
+
+    def as_dict(self) -> dict:
+        """JSON form of ``segment.json``: ``{"pairs": [[camera, target_us, source_us], ...], "skipped": {...}}``."""
+        return {"pairs": [p.as_list() for p in self.pairs], "skipped": dict(sorted(self.skipped.items()))}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> Plan:
+        pairs = [Pair(int(c), int(t), int(s)) for c, t, s in d["pairs"]]
+        return cls(pairs=pairs, skipped={str(k): int(v) for k, v in d["skipped"].items()}, candidates=len(pairs))
+
+    @property
+    def targets(self) -> list[int]:
+        """Sorted distinct target timestamps."""
+        return sorted({p.target_us for p in self.pairs})
+
+    @property
+    def frames(self) -> list[int]:
+        """Sorted distinct timestamps of every target and source frame."""
+        return sorted({p.target_us for p in self.pairs} | {p.source_us for p in self.pairs})
+
+
+def pairs_wanted(split: str, cfg: SamplingConfig) -> int:
+    """How many pairs per segment and camera a split gets (0: all): ``pairs_training`` for ``training``,
+    ``pairs_validation`` for every other split (validation, testing)."""
+    return cfg.pairs_training if split == "training" else cfg.pairs_validation
+
+
+def evenly_spaced(count: int, wanted: int) -> list[int]:
+    """Indices of ``wanted`` items evenly spaced over ``count`` (first and last included; 0: all).
+
+    ``np.linspace(0, count - 1, wanted).round()``, made unique; every index when ``wanted`` is 0 or at least
+    ``count``.
+    """
+    if count <= 0:
+        return []
+    if wanted <= 0 or wanted >= count:
+        return list(range(count))
+    return sorted({int(i) for i in np.linspace(0, count - 1, wanted).round().astype(np.int64)})
+
+
+def _camera_centre(world_from_vehicle: object, vehicle_from_cam: np.ndarray) -> np.ndarray | None:
+    """(3,) world position of the camera centre, or None when the pose is missing or not finite."""
+    if world_from_vehicle is None:
+        return None
+    pose = np.asarray(world_from_vehicle, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        return None
+    return (pose @ vehicle_from_cam)[:3, 3]
+
+
+def plan_pairs(
+    frame_timestamps: Sequence[int],
+    camera_poses: Mapping[int, object],
+    vehicle_from_cam: object,
+    split: str,
+    cfg: SamplingConfig,
+    *,
+    camera: int = 1,
+    unusable_targets: Mapping[int, str] | None = None,
+) -> Plan:
+    """Plan the pairs of one camera of a segment.
+
+    Candidates are all target indices ``t`` whose source index ``t - source_offset`` lies inside the segment.
+    A candidate is skipped (and counted) when the pose of its target or source is missing or not finite
+    (``invalid_pose``), when the target is in ``unusable_targets`` (counted under the reason given there), or
+    when the camera centres of target and source are closer than ``min_baseline_m`` (``too_little_baseline``).
+    Among the remaining candidates, ``N`` evenly spaced by index are chosen (:func:`evenly_spaced`,
+    ``N = pairs_wanted(split, cfg)``, 0 keeps all).
+
+    Args:
+        frame_timestamps: timestamps (µs) of every frame of the segment; sorted here.
+        camera_poses: ``timestamp_us -> (4, 4) world_from_vehicle`` at the camera's exposure (the
+            ``camera_image`` pose); a ``(pose, pose_timestamp_s)`` tuple is accepted too. Missing = invalid.
+        vehicle_from_cam: (4, 4) camera extrinsic.
+        split: ``training``, ``validation`` or ``testing`` (chooses N).
+        cfg: the sampling config.
+        camera: CameraName id written into the pairs.
+        unusable_targets: ``timestamp_us -> reason`` of frames that cannot be targets (e.g. ``no_lidar``).
+
+    Returns:
+        The plan of this camera; pairs sorted by target time.
+    """
+    extrinsic = as_array("vehicle_from_cam", vehicle_from_cam, (4, 4))
+    if cfg.source_offset == 0:
+        raise ShapeError("source_offset: must not be 0 (a frame cannot be its own source)")
+    stamps = sorted(int(t) for t in frame_timestamps)
+    if len(set(stamps)) != len(stamps):
+        raise ShapeError("frame_timestamps: duplicate timestamps")
+    unusable = dict(unusable_targets or {})
+
+    centres: list[np.ndarray | None] = []
+    for t in stamps:
+        pose = camera_poses.get(t)
+        if isinstance(pose, tuple):
+            pose = pose[0]
+        centres.append(_camera_centre(pose, extrinsic))
+
+    skipped: dict[str, int] = {}
+    valid: list[Pair] = []
+    n = len(stamps)
+    lo, hi = max(0, cfg.source_offset), min(n, n + cfg.source_offset)
+    for ti in range(lo, hi):
+        si = ti - cfg.source_offset
+        target, source = centres[ti], centres[si]
+        if target is None or source is None:
+            reason = INVALID_POSE
+        elif stamps[ti] in unusable:
+            reason = unusable[stamps[ti]]
+        elif float(np.linalg.norm(target - source)) < cfg.min_baseline_m:
+            reason = TOO_LITTLE_BASELINE
+        else:
+            valid.append(Pair(int(camera), stamps[ti], stamps[si]))
+            continue
+        skipped[reason] = skipped.get(reason, 0) + 1
+    chosen = [valid[i] for i in evenly_spaced(len(valid), pairs_wanted(split, cfg))]
+    return Plan(pairs=chosen, skipped=dict(sorted(skipped.items())), candidates=max(0, hi - lo))
+
+
+def merge_plans(plans: Sequence[Plan]) -> Plan:
+    """One plan from the plans of several cameras: pairs sorted by (camera, target), skip counts summed."""
+    pairs = sorted(p for plan in plans for p in plan.pairs)
+    skipped: dict[str, int] = {}
+    for plan in plans:
+        for reason, count in plan.skipped.items():
+            skipped[reason] = skipped.get(reason, 0) + count
+    return Plan(pairs=pairs, skipped=dict(sorted(skipped.items())), candidates=sum(p.candidates for p in plans))
+
+
+def nearest_labelled(timestamp_us: int, labelled_us: Sequence[int]) -> int | None:
+    """The labelled timestamp nearest in time to ``timestamp_us`` (ties: the earlier one); None when none.
+
+    A labelled frame is its own nearest.
+    """
+    if not labelled_us:
+        return None
+    stamps = np.asarray(sorted(int(t) for t in labelled_us), dtype=np.int64)
+    gaps = np.abs(stamps - int(timestamp_us))
+    return int(stamps[int(np.argmin(gaps))])  # argmin takes the first minimum: the earlier on a tie

@@ -1,0 +1,103 @@
+"""``rp2build synth``: write synthetic segments (Waymo v2 Parquet + truth) for a :class:`.config.SynthConfig`."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from rp2build.sources import waymo_schema as ws
+from rp2build.sources.synthetic.config import SegmentSpec, SynthConfig, resolve_segments
+from rp2build.sources.synthetic.drive import Drive
+from rp2build.sources.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
+from rp2build.sources.synthetic.waymo_writer import WaymoSegmentWriter
+
+
+@dataclass(frozen=True)
+class SyntheticSegment:
+    """What :func:`run` wrote for one segment.
+
+    Attributes:
+        split, segment: where it is.
+        frames: number of frames.
+        scene: the scene classifier's expected answer (``night``, ``highway``, ``city``, ``suburb``).
+        paths: component name -> Parquet path.
+        truth_npz, truth_json: the truth files.
+        skipped: true when the segment was already complete (same spec) and not rewritten.
+        seconds: wall time spent on it.
+    """
+
+    split: str
+    segment: str
+    frames: int
+    scene: str
+    paths: dict[str, str]
+    truth_npz: str
+    truth_json: str
+    skipped: bool
+    seconds: float
+
+    def __str__(self) -> str:
+        what = "kept" if self.skipped else f"wrote {self.frames} frames in {self.seconds:.1f} s"
+        return f"{self.split}/{self.segment} ({self.scene}): {what}"
+
+
+def _complete(root: Path, spec: SegmentSpec, params: dict) -> bool:
+    npz, js = truth_paths(root, spec.split, spec.name)
+    if not (npz.is_file() and js.is_file()):
+        return False
+    try:
+        old = json.loads(js.read_text())
+    except (OSError, ValueError):
+        return False
+    if old != json.loads(json.dumps(params)):
+        return False
+    comps = (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS)
+    return all(Path(ws.component_path(str(root), spec.split, c, spec.name)).is_file() for c in comps)
+
+
+def write_segment(spec: SegmentSpec, root: str | Path, *, overwrite: bool = False,
+                  progress: bool = True) -> SyntheticSegment:  # fmt: skip
+    """Generate and write one segment (Parquet components, then the truth ``.npz`` and ``.json`` last)."""
+    start = time.perf_counter()
+    root = Path(root)
+    drive = Drive(spec)
+    params = build_truth_params(drive)
+    npz, js = truth_paths(root, spec.split, spec.name)
+    writer = WaymoSegmentWriter(root, spec.split, spec.name, wild=spec.wild, seed=spec.seed)
+    paths = {c: str(writer.path(c)) for c in (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS)}
+    if not overwrite and _complete(root, spec, params):
+        return SyntheticSegment(spec.split, spec.name, spec.frames, spec.scene, paths, str(npz), str(js), True,
+                                time.perf_counter() - start)  # fmt: skip
+    js.unlink(missing_ok=True)  # the segment is incomplete until the truth json is back
+    order = list(range(spec.frames))
+    if spec.wild:
+        order = [int(i) for i in np.random.default_rng([spec.seed, 6]).permutation(spec.frames)]
+    bar = tqdm(total=spec.frames, desc=f"synth {spec.split}/{spec.name[:12]}", unit="frame",
+               disable=None if progress else True)  # fmt: skip
+    try:
+        with writer:
+            writer.write_calibrations(drive.rigs, drive.lidar)
+            for i in order:
+                writer.add_frame(drive.frame(i), spec.time_of_day, spec.location, spec.weather)
+                bar.update(1)
+    finally:
+        bar.close()
+    write_truth(root, spec.split, spec.name, build_truth_arrays(drive), params)
+    return SyntheticSegment(spec.split, spec.name, spec.frames, spec.scene, paths, str(npz), str(js), False,
+                            time.perf_counter() - start)  # fmt: skip
+
+
+def run(config: SynthConfig) -> list[SyntheticSegment]:
+    """Write every segment ``config`` asks for under ``config.out``; returns what was written (in order)."""
+    specs = resolve_segments(config)
+    out = []
+    for spec in specs:
+        seg = write_segment(spec, config.out, overwrite=config.overwrite, progress=config.progress)
+        tqdm.write(f"rp2build synth: {seg}")
+        out.append(seg)
+    return out

@@ -1,0 +1,344 @@
+"""Ground truth of a synthetic segment: ``ROOT/<split>/truth/<segment>.npz`` + ``.json``, and ray casting in it.
+
+The ``.npz`` holds (float64 unless said; F frames):
+
+- ``timestamps_us`` (F,) int64: ``key.frame_timestamp_micros`` (sweep starts);
+- ``vehicle_pose_timestamp_s`` (F,), ``world_from_vehicle`` (F, 4, 4): the ``vehicle_pose`` rows (mid-sweep);
+- per camera ``NAME`` (``FRONT`` ...): ``camera_NAME_world_from_vehicle`` (F, 4, 4) and
+  ``camera_NAME_pose_timestamp_s`` (F,) (the exposure), ``camera_NAME_vehicle_from_cam`` (4, 4),
+  ``camera_NAME_K`` (3, 3) (pixel-centre convention), ``camera_NAME_distortion`` (5,), ``camera_NAME_size_px``
+  (2,) int64 (width, height);
+- ``plane_normal`` (F, 3) unit up normal ``m`` and ``plane_offset_m`` (F,) ``e`` of the road plane in ``world``
+  (``m · X = e``; one plane per segment, repeated per frame, exact: the road mesh lies on it);
+- ``world_from_local`` (4, 4) (a pure translation), ``mesh_vertices_local`` (V, 3), ``mesh_triangles`` (T, 3)
+  int32, ``mesh_labels`` (T,) int8 (Waymo classes), ``mesh_instances`` (T,) int32: the static world;
+- moving cars: ``dynamic_vertices_body`` (Vd, 3) in each car's body frame, ``dynamic_triangles`` (Td, 3) int32
+  (into ``dynamic_vertices_body``), ``dynamic_labels``, ``dynamic_instances``, ``dynamic_object`` (Td,) int32
+  (which car), ``dynamic_motion`` (K, 10): s0, speed, lateral, facing_back, suspension (pitch amp, freq, phase,
+  roll amp, freq, phase); with ``route`` and ``ego_motion`` (same layout) and the ``t0_us`` of the ``.json``,
+  :meth:`SegmentTruth.local_from_objects` places them at any time;
+- ``vehicle_from_lidar`` (4, 4) of TOP.
+
+The ``.json`` holds the resolved segment spec, the route and road layout, the timing conventions and counts.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rp2build.errors import InputError, ShapeError
+from rp2build.geometry.checks import as_array
+from rp2build.geometry.frames import invert_rigid
+from rp2build.geometry.plane import Plane
+from rp2build.io.atomic import write_bytes
+from rp2build.sources.records import CAMERA_NAMES
+from rp2build.sources.synthetic.raycast import Caster
+from rp2build.sources.synthetic.scene import Mesh
+from rp2build.sources.synthetic.trajectory import Mover, RoadPlane, Route, Suspension
+
+#: Bumped whenever the generator changes what it writes for a spec (reruns then rewrite).
+GENERATOR_VERSION = 1
+
+
+def truth_paths(root: str | Path, split: str, segment: str) -> tuple[Path, Path]:
+    """``(ROOT/<split>/truth/<segment>.npz, ... .json)``."""
+    folder = Path(root) / split / "truth"
+    return folder / f"{segment}.npz", folder / f"{segment}.json"
+
+
+def _motion_row(m: Mover) -> list[float]:
+    s = m.suspension or Suspension()
+    return [m.s0_m, m.speed_mps, m.lateral_m, float(m.facing_back), s.pitch_amp_rad, s.pitch_freq_hz,
+            s.pitch_phase_rad, s.roll_amp_rad, s.roll_freq_hz, s.roll_phase_rad]  # fmt: skip
+
+
+def _mover(route: Route, row: np.ndarray) -> Mover:
+    susp = Suspension(*[float(x) for x in row[4:10]])
+    has = susp.pitch_amp_rad != 0.0 or susp.roll_amp_rad != 0.0
+    return Mover(route, float(row[0]), float(row[1]), float(row[2]), bool(row[3] > 0.5), susp if has else None)
+
+
+@dataclass(frozen=True)
+class SegmentTruth:
+    """The truth of one segment (see the module docstring for every array).
+
+    Attributes:
+        segment, split: identify the segment.
+        arrays: every array of the ``.npz`` by name.
+        params: the ``.json`` content.
+    """
+
+    segment: str
+    split: str
+    arrays: dict[str, np.ndarray]
+    params: dict
+
+    # --- convenient views --------------------------------------------------------------------------------------
+    @property
+    def timestamps_us(self) -> np.ndarray:
+        return self.arrays["timestamps_us"]
+
+    @property
+    def world_from_vehicle(self) -> np.ndarray:
+        """(F, 4, 4) ``vehicle_pose`` per frame."""
+        return self.arrays["world_from_vehicle"]
+
+    @property
+    def world_from_local(self) -> np.ndarray:
+        return self.arrays["world_from_local"]
+
+    @property
+    def cameras(self) -> tuple[int, ...]:
+        return tuple(int(c) for c in self.params["spec"]["cameras"])
+
+    def camera_world_from_vehicle(self, camera: int) -> np.ndarray:
+        """(F, 4, 4) pose of the car at camera ``camera``'s exposure, per frame."""
+        return self.arrays[f"camera_{CAMERA_NAMES[camera]}_world_from_vehicle"]
+
+    def camera_pose_timestamp_s(self, camera: int) -> np.ndarray:
+        """(F,) exposure time of camera ``camera``, seconds since the epoch."""
+        return self.arrays[f"camera_{CAMERA_NAMES[camera]}_pose_timestamp_s"]
+
+    def world_from_optical(self, frame: int, camera: int = 1) -> np.ndarray:
+        """(4, 4) ``world_from_optical`` of camera ``camera`` at its exposure in frame ``frame``."""
+        from rp2build.geometry.frames import CAM_FROM_OPTICAL
+
+        name = CAMERA_NAMES[camera]
+        return self.camera_world_from_vehicle(camera)[frame] @ self.arrays[f"camera_{name}_vehicle_from_cam"] @ (
+            CAM_FROM_OPTICAL
+        )
+
+    def plane(self, frame: int = 0) -> Plane:
+        """The road plane of frame ``frame`` in ``world``."""
+        return Plane(self.arrays["plane_normal"][frame], float(self.arrays["plane_offset_m"][frame]))
+
+    @property
+    def route(self) -> Route:
+        r = self.params["route"]
+        return Route(r["heading0_rad"], r["curvature_per_m"], RoadPlane(r["grad_x"], r["grad_y"]))
+
+    def tau_s(self, time_s: float) -> float:
+        """Seconds since the segment start of an epoch time in seconds."""
+        return float(time_s) - self.params["t0_us"] / 1e6
+
+    def ego_world_from_vehicle(self, time_s: float) -> np.ndarray:
+        """(4, 4) true ego pose at any epoch time (seconds), e.g. a LiDAR column's firing time."""
+        ego = _mover(self.route, self.arrays["ego_motion"][0])
+        return self.world_from_local @ ego.local_from_body(self.tau_s(time_s))[0]
+
+    def local_from_objects(self, time_s: float) -> np.ndarray:
+        """(K, 4, 4) ``local_from_body`` of the moving cars at an epoch time (seconds)."""
+        motion = self.arrays["dynamic_motion"]
+        route = self.route
+        tau = self.tau_s(time_s)
+        if motion.shape[0] == 0:
+            return np.zeros((0, 4, 4))
+        return np.stack([_mover(route, row).local_from_body(tau)[0] for row in motion])
+
+    def meshes(self) -> tuple[Mesh, tuple[Mesh, ...]]:
+        """The static mesh (``local``) and one mesh per moving car (body frame), for :class:`.raycast.Caster`."""
+        a = self.arrays
+
+        def mesh(v, t, lab, inst) -> Mesh:
+            n = t.shape[0]
+            return Mesh(v, t, lab, inst, np.zeros(n, np.uint8), np.zeros((n, 3), np.float32), np.zeros((n, 3)),
+                        np.zeros((n, 3), np.float32))  # fmt: skip
+
+        static = mesh(a["mesh_vertices_local"], a["mesh_triangles"], a["mesh_labels"], a["mesh_instances"])
+        dyn = []
+        for k in range(a["dynamic_motion"].shape[0]):
+            sel = a["dynamic_object"] == k
+            tris = a["dynamic_triangles"][sel]
+            used = np.unique(tris)
+            remap = np.full(a["dynamic_vertices_body"].shape[0], -1, np.int64)
+            remap[used] = np.arange(used.size)
+            dyn.append(mesh(a["dynamic_vertices_body"][used], remap[tris].astype(np.int32), a["dynamic_labels"][sel],
+                            a["dynamic_instances"][sel]))  # fmt: skip
+        return static, tuple(dyn)
+
+
+def build_truth_arrays(drive) -> dict[str, np.ndarray]:
+    """The ``.npz`` arrays of a :class:`.drive.Drive` (no rendering)."""
+    from rp2build.sources.synthetic.drive import VEHICLE_POSE_OFFSET_S
+
+    f = drive.spec.frames
+    ts = np.array([drive.timestamp_us(i) for i in range(f)], np.int64)
+    taus = (ts - drive.t0_us) / 1e6
+    out: dict[str, np.ndarray] = {
+        "timestamps_us": ts,
+        "vehicle_pose_timestamp_s": (ts + int(VEHICLE_POSE_OFFSET_S * 1e6)) / 1e6,
+        "world_from_vehicle": drive.world_from_vehicle_at(taus + VEHICLE_POSE_OFFSET_S),
+    }
+    for cam, rig in sorted(drive.rigs.items()):
+        name = CAMERA_NAMES[cam]
+        t_us = np.array([drive.camera_time_us(i, cam) for i in range(f)], np.int64)
+        out[f"camera_{name}_world_from_vehicle"] = drive.world_from_vehicle_at((t_us - drive.t0_us) / 1e6)
+        out[f"camera_{name}_pose_timestamp_s"] = t_us / 1e6
+        out[f"camera_{name}_vehicle_from_cam"] = rig.vehicle_from_cam.copy()
+        out[f"camera_{name}_K"] = rig.intrinsics.K.copy()
+        out[f"camera_{name}_distortion"] = rig.distortion.copy()
+        out[f"camera_{name}_size_px"] = np.array([rig.width_px, rig.height_px], np.int64)
+    plane = drive.route.plane
+    e = plane.offset_in_world(drive.world_from_local)
+    out["plane_normal"] = np.tile(plane.normal_local, (f, 1))
+    out["plane_offset_m"] = np.full(f, e)
+    out["world_from_local"] = drive.world_from_local.copy()
+    static = drive.world.static
+    out["mesh_vertices_local"] = static.vertices
+    out["mesh_triangles"] = static.triangles
+    out["mesh_labels"] = static.labels
+    out["mesh_instances"] = static.instances
+    verts, tris, labs, insts, objs, motion = [], [], [], [], [], []
+    offset = 0
+    for k, d in enumerate(drive.world.dynamic):
+        verts.append(d.mesh.vertices)
+        tris.append(d.mesh.triangles + offset)
+        offset += d.mesh.vertices.shape[0]
+        labs.append(d.mesh.labels)
+        insts.append(d.mesh.instances)
+        objs.append(np.full(d.mesh.num_triangles, k, np.int32))
+        motion.append(_motion_row(d.mover))
+    out["dynamic_vertices_body"] = np.vstack(verts) if verts else np.zeros((0, 3))
+    out["dynamic_triangles"] = (np.vstack(tris) if tris else np.zeros((0, 3))).astype(np.int32)
+    out["dynamic_labels"] = (np.concatenate(labs) if labs else np.zeros(0)).astype(np.int8)
+    out["dynamic_instances"] = (np.concatenate(insts) if insts else np.zeros(0)).astype(np.int32)
+    out["dynamic_object"] = np.concatenate(objs) if objs else np.zeros(0, np.int32)
+    out["dynamic_motion"] = np.array(motion, np.float64).reshape(-1, 10)
+    out["ego_motion"] = np.array([_motion_row(drive.ego)], np.float64)
+    out["vehicle_from_lidar"] = drive.lidar.vehicle_from_lidar.copy()
+    return out
+
+
+def build_truth_params(drive) -> dict:
+    """The ``.json`` content of a :class:`.drive.Drive`."""
+    from rp2build.sources.synthetic import drive as drive_mod
+    from rp2build.sources.synthetic import trajectory as tr
+
+    r = drive.route
+    return {
+        "generator_version": GENERATOR_VERSION,
+        "segment": drive.spec.name,
+        "spec": drive.spec.as_dict(),
+        "t0_us": int(drive.t0_us),
+        "world_from_local": drive.world_from_local.tolist(),
+        "route": {"heading0_rad": r.heading0_rad, "curvature_per_m": r.curvature_per_m, "grad_x": r.plane.grad_x,
+                  "grad_y": r.plane.grad_y},  # fmt: skip
+        "layout": asdict(drive.layout),
+        "ego_lateral_m": drive.ego.lateral_m,
+        "timing": {
+            "frame_period_us": tr.FRAME_PERIOD_US,
+            "sweep_s": tr.SWEEP_S,
+            "vehicle_pose_offset_s": tr.VEHICLE_POSE_OFFSET_S,
+            "camera_pose_offset_s": {CAMERA_NAMES[c]: rig.pose_offset_s for c, rig in sorted(drive.rigs.items())},
+            "lidar_column_fire_s": "(c + 0.5) / W * sweep_s after the frame timestamp",
+            "camera": "global shutter: trigger = pose_timestamp - shutter/2, readout_done = trigger + shutter",
+            "labelled_frames": f"index % {drive_mod.LABEL_EVERY} == 0",
+        },
+        "lighting": {"time_of_day": drive.spec.time_of_day, "weather": drive.spec.weather},
+        "counts": {"static_triangles": drive.world.static.num_triangles, "moving_cars": len(drive.world.dynamic),
+                   "parked_cars": int(drive.world.parked_cars_local.shape[0]),
+                   "pedestrian_figures": int(drive.world.pedestrians_local.shape[0])},  # fmt: skip
+    }
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """A deterministic ``.npz`` (fixed zip timestamps, sorted names, deflate), readable by ``np.load``."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name in sorted(arrays):
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            data = io.BytesIO()
+            np.lib.format.write_array(data, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            zf.writestr(info, data.getvalue())
+    return buf.getvalue()
+
+
+def write_truth(root: str | Path, split: str, segment: str, arrays: dict[str, np.ndarray], params: dict) -> None:
+    """Write the ``.npz`` then the ``.json`` (last: its presence marks the segment complete)."""
+    npz, js = truth_paths(root, split, segment)
+    write_bytes(npz, npz_bytes(arrays))
+    write_bytes(js, (json.dumps(params, indent=1, sort_keys=True, allow_nan=False) + "\n").encode())
+
+
+def load_truth(root: str | Path, split: str, segment: str) -> SegmentTruth:
+    """Read a segment's truth.
+
+    Raises:
+        InputError: the truth files are missing or unreadable.
+    """
+    npz, js = truth_paths(root, split, segment)
+    try:
+        with np.load(npz, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        params = json.loads(js.read_text())
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise InputError(f"cannot read synthetic truth ({exc})", segment=segment, path=str(npz)) from exc
+    return SegmentTruth(segment=segment, split=split, arrays=arrays, params=params)
+
+
+_CASTERS: dict[int, tuple[SegmentTruth, Caster]] = {}
+
+
+def _caster(truth: SegmentTruth) -> Caster:
+    hit = _CASTERS.get(id(truth))
+    if hit is not None and hit[0] is truth:
+        return hit[1]
+    static, dyn = truth.meshes()
+    caster = Caster(static, dyn)
+    _CASTERS.clear()
+    _CASTERS[id(truth)] = (truth, caster)
+    return caster
+
+
+def raycast(truth: SegmentTruth, optical_from_world: np.ndarray, K: np.ndarray, width: int, height: int, *,
+            time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Z-depth and semantic label of every pixel of an undistorted pinhole image of the truth world.
+
+    Convention: pixel centres at integers (``K`` in the ``img`` convention); the ray of pixel (u, v) is
+    ``K⁻¹ (u, v, 1)`` in ``optical``; cast in ``local`` (float64 poses, float32 only inside open3d).
+
+    Args:
+        truth: from :func:`load_truth`.
+        optical_from_world: (4, 4) float64 camera pose.
+        K: (3, 3) camera matrix (no distortion).
+        width, height: image size in pixels.
+        time_s: epoch time (seconds) at which the moving cars are placed; None leaves them out (static world).
+
+    Returns:
+        depth_m: (height, width) float64 z-depth, NaN where no surface is hit.
+        labels: (height, width) int8 Waymo class of the hit surface, 0 where none.
+    """
+    ofw = as_array("optical_from_world", optical_from_world, (4, 4))
+    mat = as_array("K", K, (3, 3))
+    if int(width) <= 0 or int(height) <= 0:
+        raise ShapeError(f"image size must be positive, got {width} x {height}")
+    local_from_optical = invert_rigid(truth.world_from_local) @ invert_rigid(ofw)
+    # world_from_local is a translation: compose in float64 so the 15 km offsets cancel exactly.
+    vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+    pix = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
+    rays = np.einsum("ij,kj->ik", pix, np.linalg.inv(mat))
+    rays /= rays[:, 2:3]
+    dirs = np.einsum("ij,kj->ik", rays, local_from_optical[:3, :3])
+    caster = _caster(truth)
+    objects = None
+    if time_s is not None and caster.num_dynamic:
+        objects = np.stack([invert_rigid(m) for m in truth.local_from_objects(time_s)])
+    hits = caster.cast(local_from_optical[:3, 3], dirs, objects)
+    depth = np.where(hits.hit, hits.t, np.nan).reshape(height, width)
+    labels = np.where(hits.hit, caster.labels[np.maximum(hits.triangle, 0)], 0).astype(np.int8)
+    return depth, labels.reshape(height, width)
+
+
+def raycast_depth(truth: SegmentTruth, optical_from_world: np.ndarray, K: np.ndarray, width: int, height: int,
+                  *, time_s: float | None = None) -> np.ndarray:  # fmt: skip
+    """(height, width) float64 z-depth of an undistorted pinhole camera in the truth world (see :func:`raycast`)."""
+    return raycast(truth, optical_from_world, K, width, height, time_s=time_s)[0]
+
+

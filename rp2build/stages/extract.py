@@ -1,0 +1,597 @@
+"""``rp2build extract``: per segment, the compact intermediates the later stages need (``.dev/STAGES.md``).
+
+For each segment of the configured splits (one unit of work, ``OUT/extract/<split>/<segment>/``):
+
+1. read the small components (calibrations, vehicle poses, camera-time poses and velocities without image
+   bytes, stats, which frames are labelled) and compute the scene features of the whole segment;
+2. plan the pairs (:mod:`rp2build.plan`) from the camera-time poses; targets without LiDAR are not planned
+   (counted as ``no_lidar``);
+3. read the LiDAR of the planned targets and of the labelled frames their plane priors lean on (for each
+   unlabelled target, the nearest labelled frame in time), keeping only points a planned camera sees or that
+   are labelled ground;
+4. read the JPEG bytes of the planned target and source frames (never re-encoded);
+5. write ``segment.json``, ``poses.parquet``, ``images.parquet``, ``lidar.parquet`` atomically, then the marker.
+
+Convention: LiDAR points stay in the frame's ``vehicle`` frame (float32 is exact to micrometres within a few
+hundred metres of the car); every pose is float64 ``world_from_vehicle``.
+"""
+
+from __future__ import annotations
+
+import statistics
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
+from tqdm.auto import tqdm
+
+from rp2build.config import ExtractConfig, config_as_dict
+from rp2build.errors import ConfigError, StageError
+from rp2build.geometry.camera import Intrinsics, normalize_pixels, project_distorted, undistort_normalized
+from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
+from rp2build.io.atomic import atomic_path, is_done, mark_done, read_marker, reset_unit, write_json
+from rp2build.plan import NO_LIDAR, merge_plans, nearest_labelled, plan_pairs
+from rp2build.runner import SegmentTask, run_segments
+from rp2build.scenes import SegmentFeatures
+from rp2build.sources import waymo_schema as ws
+from rp2build.sources.records import CameraCalibration, FrameStats, LidarCalibration, LidarPoints
+
+STAGE = "extract"
+#: Waymo object type PEDESTRIAN of the ``stats`` counts.
+PEDESTRIAN = 2
+#: Frames per row group of ``lidar.parquet`` and images per row group of ``images.parquet``.
+LIDAR_FRAMES_PER_ROW_GROUP = 8
+IMAGES_PER_ROW_GROUP = 64
+_ZSTD_LEVEL = 3
+
+POSES_SCHEMA = pa.schema(
+    [
+        ("timestamp_us", pa.int64()),
+        ("camera", pa.int8()),
+        ("world_from_vehicle", pa.list_(pa.float64(), 16)),
+        ("camera_world_from_vehicle", pa.list_(pa.float64(), 16)),
+        ("pose_timestamp_s", pa.float64()),
+        ("speed_mps", pa.float32()),
+    ]
+)
+IMAGES_SCHEMA = pa.schema([("timestamp_us", pa.int64()), ("camera", pa.int8()), ("jpeg", pa.binary())])
+LIDAR_SCHEMA = pa.schema(
+    [
+        ("timestamp_us", pa.int64()),
+        ("labelled", pa.bool_()),
+        ("points_vehicle", pa.list_(pa.float32())),
+        ("label", pa.list_(pa.int8())),
+        ("laser", pa.list_(pa.int8())),
+    ]
+)
+
+
+def stage_dir(out: str | Path) -> Path:
+    """``OUT/extract``."""
+    return Path(out) / STAGE
+
+
+def unit_dir(out: str | Path, split: str, segment: str) -> Path:
+    """``OUT/extract/<split>/<segment>``: the unit folder of one segment."""
+    return stage_dir(out) / split / segment
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Segment features (scene rules)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _most_common(values: Iterable[str | None]) -> str | None:
+    """Most common non-null value; ties go to the alphabetically first (deterministic). None when none."""
+    counts = Counter(v for v in values if v is not None)
+    if not counts:
+        return None
+    return min(counts.items(), key=lambda kv: (-kv[1], kv[0]))[0]
+
+
+def segment_features(
+    frame_timestamps: Sequence[int], velocities: Mapping[int, np.ndarray], stats: Mapping[int, FrameStats]
+) -> SegmentFeatures:
+    """The scene features of a segment, from every frame.
+
+    Args:
+        frame_timestamps: every frame of the segment.
+        velocities: ``timestamp_us -> (3,)`` linear velocity (m/s, ``world``) of the FRONT (or first) camera.
+        stats: ``timestamp_us -> FrameStats`` (may be empty).
+
+    Returns:
+        Median camera speed over the frames with a finite velocity (0 when none); most common time of day,
+        location and weather; mean PEDESTRIAN count per ``stats`` frame, from the LiDAR object counts when any
+        frame has LiDAR counts, else from the camera counts, else 0.
+    """
+    speeds = [float(np.linalg.norm(v)) for v in velocities.values() if np.all(np.isfinite(v))]
+    rows = list(stats.values())
+    if any(s.lidar_object_counts for s in rows):
+        pedestrians = [s.lidar_object_counts.get(PEDESTRIAN, 0) for s in rows]
+    elif any(s.camera_object_counts for s in rows):
+        pedestrians = [s.camera_object_counts.get(PEDESTRIAN, 0) for s in rows]
+    else:
+        pedestrians = []
+    return SegmentFeatures(
+        frames=len(frame_timestamps),
+        time_of_day=_most_common(s.time_of_day for s in rows),
+        location=_most_common(s.location for s in rows),
+        weather=_most_common(s.weather for s in rows),
+        median_speed_mps=float(statistics.median(speeds)) if speeds else 0.0,
+        pedestrians_per_frame=float(np.mean(pedestrians)) if pedestrians else 0.0,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Which LiDAR points a camera sees
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """What the visibility test needs of one camera.
+
+    Attributes:
+        intrinsics: the raw (distorted) image's intrinsics.
+        frustum: ``(x_min, x_max, y_min, y_max)`` bounds of undistorted normalised coordinates ``X/Z, Y/Z``
+            (``optical``) of every pixel of the image grown by the margin: a conservative frustum.
+        margin_px: pixels outside the image still counted as seen.
+    """
+
+    intrinsics: Intrinsics
+    frustum: tuple[float, float, float, float]
+    margin_px: float
+
+    @classmethod
+    def of(cls, cal: CameraCalibration, margin_px: float) -> CameraView:
+        intr = Intrinsics.from_calibration(cal)
+        w, h, m = intr.width_px, intr.height_px, float(margin_px)
+        # The border of the image grown by the margin, densely sampled; undistorted, its bounding box bounds
+        # the normalised coordinates of everything the (grown) image shows.
+        us = np.linspace(-0.5 - m, w - 0.5 + m, 257)
+        vs = np.linspace(-0.5 - m, h - 0.5 + m, 257)
+        border = np.concatenate(
+            [
+                np.column_stack([us, np.full_like(us, vs[0])]),
+                np.column_stack([us, np.full_like(us, vs[-1])]),
+                np.column_stack([np.full_like(vs, us[0]), vs]),
+                np.column_stack([np.full_like(vs, us[-1]), vs]),
+            ]
+        )
+        pinhole = normalize_pixels(intr.K, border)
+        xy = undistort_normalized(pinhole, intr.distortion)
+        bad = ~np.all(np.isfinite(xy), axis=1)
+        if np.any(bad):  # beyond the fold of the model: fall back to twice the pinhole extent there
+            xy[bad] = 2.0 * pinhole[bad]
+        # Both the undistorted and the pinhole extents, for safety against either model being the wider.
+        both = np.concatenate([xy, pinhole])
+        frustum = (float(both[:, 0].min()), float(both[:, 0].max()), float(both[:, 1].min()), float(both[:, 1].max()))
+        return cls(intrinsics=intr, frustum=frustum, margin_px=m)
+
+    def sees(self, points_optical: np.ndarray) -> np.ndarray:
+        """(N,) bool: in front of the camera (z > 0), inside the frustum, and projecting (with distortion)
+        inside the image grown by the margin. ``points_optical`` is (N, 3) float64, ``optical``."""
+        z = points_optical[:, 2]
+        out = z > 0.0
+        idx = np.flatnonzero(out)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = points_optical[idx, 0] / z[idx]
+            y = points_optical[idx, 1] / z[idx]
+        x0, x1, y0, y1 = self.frustum
+        inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+        idx = idx[inside]
+        uv = project_distorted(self.intrinsics, points_optical[idx])
+        m = self.margin_px
+        w, h = self.intrinsics.width_px, self.intrinsics.height_px
+        ok = (uv[:, 0] >= -0.5 - m) & (uv[:, 0] <= w - 0.5 + m) & (uv[:, 1] >= -0.5 - m) & (uv[:, 1] <= h - 0.5 + m)
+        out[:] = False
+        out[idx[ok]] = True
+        return out
+
+
+def keep_mask(
+    lidar: LidarPoints,
+    world_from_vehicle: np.ndarray,
+    views: Mapping[int, tuple[CameraView, np.ndarray, np.ndarray]],
+    ground_classes: Sequence[int],
+) -> np.ndarray:
+    """(N,) bool: the points of a frame that some camera sees or that are labelled ground.
+
+    Args:
+        lidar: the frame's points (``vehicle`` frame at the ``vehicle_pose`` time).
+        world_from_vehicle: (4, 4) the frame's ``vehicle_pose``.
+        views: ``camera -> (view, camera_world_from_vehicle (4, 4) at the exposure, vehicle_from_cam (4, 4))``.
+        ground_classes: semantic classes kept wherever they are (labelled frames only).
+    """
+    pts = lidar.points_vehicle
+    keep = np.zeros(pts.shape[0], dtype=bool)
+    if lidar.labels is not None and len(ground_classes):
+        keep |= np.isin(lidar.labels, np.asarray(ground_classes, dtype=lidar.labels.dtype))
+    for _camera, (view, camera_pose, vehicle_from_cam) in sorted(views.items()):
+        world_from_optical = camera_pose @ vehicle_from_cam @ CAM_FROM_OPTICAL
+        optical_from_vehicle = invert_rigid(world_from_optical) @ world_from_vehicle
+        todo = np.flatnonzero(~keep)
+        optical = pts[todo] @ optical_from_vehicle[:3, :3].T + optical_from_vehicle[:3, 3]
+        keep[todo[view.sees(optical)]] = True
+    return keep
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Reading
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _lidar_timestamps(segment: Any, lasers: Sequence[int]) -> set[int]:
+    """Frames with a ``lidar`` row for every laser (and, for TOP, a ``lidar_pose`` row): key columns only.
+
+    Uses ``segment.lidar_timestamps(laser)`` when the reader has it, else the reader's key index.
+    """
+    public = getattr(segment, "lidar_timestamps", None)
+    have: set[int] | None = None
+    for laser in lasers:
+        if public is not None:
+            stamps = set(public(laser))
+        else:
+            stamps = set(segment._file(ws.LIDAR).key_index().timestamps(laser))
+            if laser == 1:
+                stamps &= set(segment._file(ws.LIDAR_POSE).key_index().timestamps(1))
+        have = stamps if have is None else have & stamps
+    return have or set()
+
+
+def _pose_or_none(value: Any) -> np.ndarray | None:
+    if value is None:
+        return None
+    pose = np.asarray(value[0] if isinstance(value, tuple) else value, dtype=np.float64)
+    return pose if pose.shape == (4, 4) and np.all(np.isfinite(pose)) else None
+
+
+@dataclass
+class _KeptLidar:
+    labelled: bool
+    points: np.ndarray  # (N, 3) float32, vehicle
+    label: np.ndarray  # (N,) int8
+    laser: np.ndarray  # (N,) int8
+
+
+def _calibration_dict(cal: CameraCalibration) -> dict[str, Any]:
+    return {
+        "camera": int(cal.camera),
+        "f_u_px": float(cal.f_u_px),
+        "f_v_px": float(cal.f_v_px),
+        "c_u_px": float(cal.c_u_px),
+        "c_v_px": float(cal.c_v_px),
+        "distortion": [float(x) for x in np.asarray(cal.distortion, dtype=np.float64)],
+        "vehicle_from_cam": [float(x) for x in np.asarray(cal.vehicle_from_cam, dtype=np.float64).reshape(16)],
+        "width_px": int(cal.width_px),
+        "height_px": int(cal.height_px),
+        "rolling_shutter_direction": int(cal.rolling_shutter_direction),
+    }
+
+
+def _lidar_calibration_dict(cal: LidarCalibration) -> dict[str, Any]:
+    incl = cal.beam_inclinations_rad
+    return {
+        "laser": int(cal.laser),
+        "vehicle_from_lidar": [float(x) for x in np.asarray(cal.vehicle_from_lidar, dtype=np.float64).reshape(16)],
+        "beam_inclination_min_rad": float(cal.beam_inclination_min_rad),
+        "beam_inclination_max_rad": float(cal.beam_inclination_max_rad),
+        "beam_inclinations_rad": None if incl is None else [float(x) for x in np.asarray(incl, dtype=np.float64)],
+    }
+
+
+def _file_exists(path: str) -> bool:
+    try:
+        if "://" in path:
+            fs, inner = pafs.FileSystem.from_uri(path)
+        else:
+            fs, inner = pafs.LocalFileSystem(), path
+        return fs.get_file_info(inner).type == pafs.FileType.File
+    except (pa.ArrowException, OSError, ValueError):
+        return False
+
+
+def _input_paths(segment: Any) -> dict[str, str]:
+    out = {}
+    for component in (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS):
+        path = segment.path(component)
+        if component in ws.REQUIRED_COMPONENTS or _file_exists(path):
+            out[component] = path
+    return dict(sorted(out.items()))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Writing
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _write_parquet(path: Path, table: pa.Table, row_group_size: int, **kwargs: Any) -> int:
+    """Write ``table`` atomically (temp name, then rename); returns the file size in bytes."""
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, row_group_size=max(1, row_group_size), write_statistics=True, **kwargs)
+    return path.stat().st_size
+
+
+def _poses_table(
+    stamps: Sequence[int],
+    cameras: Sequence[int],
+    vehicle_poses: Mapping[int, np.ndarray],
+    camera_poses: Mapping[int, Mapping[int, Any]],
+    velocities: Mapping[int, Mapping[int, np.ndarray]],
+) -> pa.Table:
+    cols: dict[str, list] = {name: [] for name in POSES_SCHEMA.names}
+    for t in stamps:
+        vehicle = np.asarray(vehicle_poses[t], dtype=np.float64).reshape(16)
+        for cam in cameras:
+            entry = camera_poses[cam].get(t)
+            pose = None if entry is None else np.asarray(entry[0] if isinstance(entry, tuple) else entry)
+            pose_ts = entry[1] if isinstance(entry, tuple) else None
+            vel = velocities[cam].get(t)
+            cols["timestamp_us"].append(int(t))
+            cols["camera"].append(int(cam))
+            cols["world_from_vehicle"].append(vehicle.tolist())
+            cols["camera_world_from_vehicle"].append(None if pose is None else pose.reshape(16).astype(float).tolist())
+            cols["pose_timestamp_s"].append(None if pose_ts is None else float(pose_ts))
+            cols["speed_mps"].append(None if vel is None else float(np.linalg.norm(vel)))
+    return pa.table({k: pa.array(v, type=POSES_SCHEMA.field(k).type) for k, v in cols.items()}, schema=POSES_SCHEMA)
+
+
+def _images_table(images: Mapping[tuple[int, int], bytes]) -> pa.Table:
+    keys = sorted(images)
+    return pa.table(
+        {
+            "timestamp_us": pa.array([t for t, _ in keys], pa.int64()),
+            "camera": pa.array([c for _, c in keys], pa.int8()),
+            "jpeg": pa.array([images[k] for k in keys], pa.binary()),
+        },
+        schema=IMAGES_SCHEMA,
+    )
+
+
+def _list_array(arrays: Sequence[np.ndarray], value_type: pa.DataType) -> pa.Array:
+    lengths = np.array([a.size for a in arrays], dtype=np.int64)
+    offsets = np.zeros(len(arrays) + 1, dtype=np.int32 if lengths.sum() < 2**31 else np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    values = np.concatenate(arrays) if arrays else np.zeros(0)
+    flat = pa.array(values.astype(value_type.to_pandas_dtype(), copy=False), type=value_type)
+    if offsets.dtype == np.int64:
+        return pa.LargeListArray.from_arrays(pa.array(offsets), flat).cast(pa.list_(value_type))
+    return pa.ListArray.from_arrays(pa.array(offsets), flat)
+
+
+def _lidar_table(kept: Mapping[int, _KeptLidar]) -> pa.Table:
+    stamps = sorted(kept)
+    frames = [kept[t] for t in stamps]
+    return pa.table(
+        {
+            "timestamp_us": pa.array(stamps, pa.int64()),
+            "labelled": pa.array([f.labelled for f in frames], pa.bool_()),
+            "points_vehicle": _list_array([f.points.reshape(-1) for f in frames], pa.float32()),
+            "label": _list_array([f.label for f in frames], pa.int8()),
+            "laser": _list_array([f.laser for f in frames], pa.int8()),
+        },
+        schema=LIDAR_SCHEMA,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# One segment
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> dict[str, Any]:
+    unit = unit_dir(config.out, task.split, task.segment)
+    if is_done(unit):
+        return read_marker(unit)
+    reset_unit(unit)
+    sampling = config.sampling
+    cameras = tuple(sorted(set(sampling.cameras)))
+    lasers = tuple(sorted(set(config.lasers)))
+    segment = dataset.open_segment(task.split, task.segment)
+    try:
+        calibrations = segment.camera_calibrations()
+        for cam in cameras:
+            segment.camera_calibration(cam)  # raises naming the camera when it has none
+        lidar_calibrations = segment.lidar_calibrations()
+        for laser in lasers:
+            segment.lidar_calibration(laser)
+        vehicle_poses = segment.vehicle_poses()
+        stamps = list(segment.frame_timestamps())
+        camera_poses = {cam: segment.camera_poses(cam) for cam in cameras}
+        feature_camera = 1 if 1 in calibrations else min(calibrations)
+        velocities = {cam: segment.camera_velocities(cam) for cam in sorted({*cameras, feature_camera})}
+        stats = segment.stats()
+        labelled = sorted(int(t) for t in segment.labelled_timestamps())
+        with_lidar = _lidar_timestamps(segment, lasers)
+        features = segment_features(stamps, velocities[feature_camera], stats)
+
+        views = {cam: CameraView.of(calibrations[cam], config.visibility_margin_px) for cam in cameras}
+        vehicle_from_cam = {cam: np.asarray(calibrations[cam].vehicle_from_cam, dtype=np.float64) for cam in cameras}
+        labelled_set = set(labelled)
+        prior_candidates = [t for t in labelled if t in with_lidar]
+
+        # Plan; a target whose LiDAR turns out empty is excluded and the plan redone (rare: empty range images).
+        unusable = {t: NO_LIDAR for t in stamps if t not in with_lidar}
+        kept: dict[int, _KeptLidar] = {}
+        bar = tqdm(desc=f"{task.segment[:24]} lidar", unit="frame", leave=False, disable=None)
+        while True:
+            plan = merge_plans(
+                [
+                    plan_pairs(stamps, camera_poses[cam], vehicle_from_cam[cam], task.split, sampling, camera=cam,
+                               unusable_targets=unusable)  # fmt: skip
+                    for cam in cameras
+                ]
+            )
+            targets = plan.targets
+            priors = {}
+            for t in targets:
+                if t not in labelled_set:
+                    p = nearest_labelled(t, prior_candidates)
+                    if p is not None:
+                        priors[t] = p
+            needed = sorted(set(targets) | set(priors.values()))
+            todo = [t for t in needed if t not in kept]
+            target_cams: dict[int, set[int]] = {}
+            for p in plan.pairs:
+                target_cams.setdefault(p.target_us, set()).add(p.camera)
+            if todo:
+                for frame in segment.iter_frames(
+                    cameras=(), lasers=lasers, timestamps=todo, with_images=False, with_lidar=True
+                ):
+                    t = frame.timestamp_us
+                    lidar = frame.lidar
+                    n_points = 0 if lidar is None else int(lidar.points_vehicle.shape[0])
+                    cams_here = target_cams.get(t, set(cameras))
+                    frame_views = {}
+                    for cam in sorted(cams_here):
+                        pose = _pose_or_none(camera_poses[cam].get(t))
+                        if pose is not None:
+                            frame_views[cam] = (views[cam], pose, vehicle_from_cam[cam])
+                    if lidar is None or n_points == 0:
+                        kept[t] = _KeptLidar(t in labelled_set, np.zeros((0, 3), np.float32),
+                                             np.zeros(0, np.int8), np.zeros(0, np.int8))  # fmt: skip
+                    else:
+                        mask = keep_mask(lidar, frame.world_from_vehicle, frame_views, config.ground_classes)
+                        labels = lidar.labels[mask] if lidar.labels is not None else np.zeros(int(mask.sum()))
+                        kept[t] = _KeptLidar(
+                            labelled=lidar.labels is not None,
+                            points=lidar.points_vehicle[mask].astype(np.float32),
+                            label=labels.astype(np.int8),
+                            laser=lidar.laser[mask].astype(np.int8),
+                        )
+                    bar.update(1)
+            empty = [t for t in targets if kept[t].points.shape[0] == 0]
+            if not empty:
+                break
+            unusable.update({t: NO_LIDAR for t in empty})
+        bar.close()
+        # A frame read for a plan that was then redone may no longer be needed.
+        kept = {t: kept[t] for t in needed}
+        # Kept points of a target follow that target's cameras; a prior frame that is also read as a target
+        # was filtered for the target's cameras (a superset of what its plane needs).
+
+        images: dict[tuple[int, int], bytes] = {}
+        for cam in cameras:
+            frames_cam = sorted({p.target_us for p in plan.pairs if p.camera == cam}
+                                | {p.source_us for p in plan.pairs if p.camera == cam})  # fmt: skip
+            if not frames_cam:
+                continue
+            for frame in tqdm(
+                segment.iter_frames(cameras=(cam,), lasers=(), timestamps=frames_cam, with_images=True,
+                                    with_lidar=False),  # fmt: skip
+                total=len(frames_cam), desc=f"{task.segment[:24]} images", unit="frame", leave=False, disable=None,
+            ):
+                images[(frame.timestamp_us, cam)] = bytes(frame.cameras[cam].jpeg)
+        inputs = _input_paths(segment)
+    finally:
+        segment.close()
+
+    sizes = {
+        "poses.parquet": _write_parquet(
+            unit / "poses.parquet",
+            _poses_table(stamps, cameras, vehicle_poses, camera_poses, velocities),
+            row_group_size=1 << 20,
+            compression="zstd",
+            compression_level=_ZSTD_LEVEL,
+        ),
+        "images.parquet": _write_parquet(
+            unit / "images.parquet",
+            _images_table(images),
+            row_group_size=IMAGES_PER_ROW_GROUP,
+            compression="none",
+            use_dictionary=False,
+        ),
+        "lidar.parquet": _write_parquet(
+            unit / "lidar.parquet",
+            _lidar_table(kept),
+            row_group_size=LIDAR_FRAMES_PER_ROW_GROUP,
+            compression="zstd",
+            compression_level=_ZSTD_LEVEL,
+            use_dictionary=False,
+            use_byte_stream_split=["points_vehicle.list.element"],  # floats: ~20 % smaller under zstd
+        ),
+    }
+    info_json = {
+        "segment": task.segment,
+        "split": task.split,
+        "input": inputs,
+        "features": features.as_dict(),
+        "cameras": {str(c): _calibration_dict(cal) for c, cal in sorted(calibrations.items())},
+        "lidars": {str(k): _lidar_calibration_dict(cal) for k, cal in sorted(lidar_calibrations.items())},
+        "sampling_cameras": list(cameras),
+        "plan": plan.as_dict(),
+        "labelled_timestamps": labelled,
+        "prior_frames": sorted(set(priors.values())),
+        "prior_of": {str(t): p for t, p in sorted(priors.items())},
+        "lidar_frames": sorted(kept),
+    }
+    segment_json = unit / "segment.json"
+    write_json(segment_json, info_json)
+    sizes["segment.json"] = segment_json.stat().st_size
+    total = sum(sizes.values())
+    marker = {
+        "bytes": dict(sorted(sizes.items())),
+        "bytes_total": total,
+        "frames": len(stamps),
+        "pairs": len(plan.pairs),
+        "images": len(images),
+        "lidar_frames": len(kept),
+        "lidar_points": int(sum(k.points.shape[0] for k in kept.values())),
+        "skipped": dict(sorted(plan.skipped.items())),
+    }
+    tqdm.write(
+        f"rp2build extract: {task.split}/{task.segment}: {len(plan.pairs)} pairs, {len(kept)} LiDAR frames, "
+        f"{total / 1e6:.2f} MB (images {sizes['images.parquet'] / 1e6:.2f}, lidar {sizes['lidar.parquet'] / 1e6:.2f})"
+    )
+    mark_done(unit, marker)
+    return marker
+
+
+def tasks_of(dataset: Any, config: ExtractConfig) -> list[SegmentTask]:
+    """One task per segment of the configured splits (in config order), segments sorted by name.
+
+    Raises:
+        ConfigError: a segment named in ``config.segments`` is in none of the splits.
+    """
+    available = set(dataset.splits())
+    tasks = []
+    for split in config.splits:
+        if split not in available:
+            tqdm.write(f"rp2build extract: no {split!r} folder in {config.input}; skipped")
+            continue
+        names = dataset.segments(split)
+        if config.segments:
+            names = [s for s in names if s in set(config.segments)]
+        tasks += [SegmentTask(split, s) for s in sorted(names)]
+    if config.segments:
+        missing = sorted(set(config.segments) - {t.segment for t in tasks})
+        if missing:
+            raise ConfigError(f"--segments: {', '.join(missing)} not found in splits {', '.join(config.splits)}")
+    return tasks
+
+
+def run(config: ExtractConfig) -> int:
+    """Extract every segment of ``config.input`` into ``OUT/extract``; 1 when some segment failed, else 0.
+
+    Resumable: a segment with a completion marker is skipped, one without is redone from scratch.
+    """
+    from rp2build.sources.waymo_v2 import WaymoV2Dataset
+
+    dataset = WaymoV2Dataset(config.input)
+    tasks = tasks_of(dataset, config)
+    if not tasks:
+        raise StageError(f"{config.input}: no segment found in splits {', '.join(config.splits)}")
+    out = stage_dir(config.out)
+    write_json(out / "_CONFIG.json", config_as_dict(config))
+    results = run_segments(STAGE, out, tasks, lambda task: _extract_segment(dataset, config, task))
+    failed = [r for r in results if not r.ok]
+    if failed:
+        tqdm.write(f"rp2build extract: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})")
+    return 1 if failed else 0
+

@@ -1,0 +1,503 @@
+"""``rp2build fit-planes``: the road plane in ``world`` of every frame whose LiDAR ``extract`` kept.
+
+Per frame of ``OUT/extract/<split>/<segment>/lidar.parquet`` (``.dev/STAGES.md``):
+
+1. candidates, in the frame's ``vehicle`` frame: points inside the region ahead of the frame's reference
+   camera (``ahead_m`` along the camera's horizontal forward axis, ``± lateral_m`` across it), and
+   - labelled frame (``method = "labelled"``): labelled road or lane marker (``road_classes``);
+   - unlabelled frame: within ``prior_band_m`` of a prior plane: the plane of the nearest labelled frame
+     (fitted first, stored in ``world``, hence carried along by odometry: ``"prior_labelled"``), or, when there
+     is none (or its fit failed), the ground under the car, ``z = 0`` in ``vehicle`` (``"prior_ground"``);
+     then ``prior_refits`` times: the candidates again within the band of the new plane, and a new fit;
+2. at most ``max_points`` of them (seeded subsample), RANSAC (open3d ``segment_plane``, seeded);
+3. least squares on the RANSAC inliers, then once more on every candidate within ``ransac_distance_m`` of that
+   plane (:func:`rp2build.geometry.plane.fit_plane_least_squares`);
+4. sanity checks: at least ``min_inliers``; the normal within ``max_tilt_deg`` of the vehicle's up axis; the
+   camera's height above the plane within ``max_height_error_m`` of its mounting height (its z in ``vehicle``,
+   whose origin is on the ground). A failed fit is written with its reason and no plane; nothing is invented.
+
+Convention: every fit runs on float64 points relative to the vehicle (metres from the car), never on ``world``
+coordinates (kilometres from the origin); only the result is expressed in ``world``: with
+``world_from_vehicle = (R, t)`` and the plane ``n · X_v = e_v``, ``m = R n``, ``e = e_v + m · t``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm.auto import tqdm
+
+from rp2build.config import FitPlanesConfig, config_as_dict
+from rp2build.errors import InputError, ShapeError, StageError
+from rp2build.geometry.plane import Plane, fit_plane_least_squares, plane_tilt_rad
+from rp2build.io.atomic import MARKER, atomic_path, is_done, mark_done, read_json, read_marker, reset_unit, write_json
+from rp2build.runner import SegmentTask, run_segments
+from rp2build.sources.waymo_schema import SPLITS
+
+STAGE = "fit_planes"
+EXTRACT = "extract"
+
+LABELLED = "labelled"
+PRIOR_LABELLED = "prior_labelled"
+PRIOR_GROUND = "prior_ground"
+
+#: Failure reasons.
+NO_LIDAR = "no_lidar"
+TOO_FEW_POINTS = "too_few_points"
+TOO_FEW_INLIERS = "too_few_inliers"
+TILT = "tilt"
+HEIGHT = "height"
+DEGENERATE = "degenerate"
+
+_UP = np.array([0.0, 0.0, 1.0])
+
+PLANES_SCHEMA = pa.schema(
+    [
+        ("timestamp_us", pa.int64()),
+        ("ok", pa.bool_()),
+        ("reason", pa.string()),
+        ("normal_world", pa.list_(pa.float64(), 3)),
+        ("offset_m", pa.float64()),
+        ("inliers", pa.int32()),
+        ("rmse_m", pa.float32()),
+        ("method", pa.string()),
+        ("prior_timestamp_us", pa.int64()),
+        ("candidates", pa.int32()),
+        ("camera", pa.int8()),
+        ("camera_height_m", pa.float64()),
+    ]
+)
+
+
+def stage_dir(out: str | Path) -> Path:
+    """``OUT/fit_planes``."""
+    return Path(out) / STAGE
+
+
+def unit_dir(out: str | Path, split: str, segment: str) -> Path:
+    """``OUT/fit_planes/<split>/<segment>``."""
+    return stage_dir(out) / split / segment
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The fit (vehicle frame, float64)
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Fit:
+    """One plane attempt in the frame's ``vehicle`` frame.
+
+    Attributes:
+        plane: the plane ``n · X_v = e_v`` (``vehicle``, unit up normal), None when the fit failed.
+        reason: None when ok, else the failure reason.
+        inliers: candidates within the inlier distance of the final plane (0 when none was fitted).
+        rmse_m: RMS distance of those inliers to the plane (NaN when none was fitted).
+        candidates: points that went into the fit (before the subsample).
+        camera_height_m: the reference camera's height above the plane (NaN when none was fitted).
+    """
+
+    plane: Plane | None
+    reason: str | None
+    inliers: int
+    rmse_m: float
+    candidates: int
+    camera_height_m: float = float("nan")
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+
+@dataclass(frozen=True)
+class Region:
+    """The region of road points ahead of a camera, in ``vehicle``.
+
+    Attributes:
+        centre: (3,) camera centre in ``vehicle``, metres.
+        forward: (3,) unit horizontal forward axis of the camera in ``vehicle`` (z = 0).
+        left: (3,) unit horizontal axis to its left.
+        mounting_height_m: the camera's z in ``vehicle`` (the vehicle origin is on the ground).
+    """
+
+    centre: np.ndarray
+    forward: np.ndarray
+    left: np.ndarray
+    mounting_height_m: float
+
+    @classmethod
+    def of(cls, vehicle_from_cam: np.ndarray) -> Region:
+        ext = np.asarray(vehicle_from_cam, dtype=np.float64).reshape(4, 4)
+        fwd = np.array([ext[0, 0], ext[1, 0], 0.0])  # the cam x axis (optical axis), horizontal
+        norm = float(np.linalg.norm(fwd))
+        if not norm > 1e-6:
+            raise ShapeError("vehicle_from_cam: the camera looks straight up or down; no region ahead")
+        fwd /= norm
+        return cls(centre=ext[:3, 3].copy(), forward=fwd, left=np.array([-fwd[1], fwd[0], 0.0]),
+                   mounting_height_m=float(ext[2, 3]))  # fmt: skip
+
+    def mask(self, points_vehicle: np.ndarray, ahead_m: tuple[float, float], lateral_m: float) -> np.ndarray:
+        """(N,) bool of (N, 3) ``vehicle`` points inside ``ahead_m`` ahead and ``± lateral_m`` across."""
+        rel = points_vehicle - self.centre
+        ahead = rel @ self.forward
+        across = rel @ self.left
+        return (ahead >= ahead_m[0]) & (ahead <= ahead_m[1]) & (np.abs(across) <= lateral_m)
+
+
+def _subsample(n: int, max_points: int, seed: int, timestamp_us: int) -> np.ndarray | None:
+    """Sorted indices of a seeded subsample of ``max_points`` of ``n`` (None: keep all)."""
+    if n <= max_points:
+        return None
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(timestamp_us) & 0xFFFFFFFF,
+                                                        int(timestamp_us) >> 32]))  # fmt: skip
+    return np.sort(rng.choice(n, size=max_points, replace=False))
+
+
+def _ransac_inliers(points: np.ndarray, distance_m: float, iterations: int, seed: int) -> np.ndarray:
+    """Indices of RANSAC inliers (open3d ``segment_plane``, 3 points a hypothesis, seeded).
+
+    ``points`` are (N, 3) float64 metres near the origin (``vehicle``).
+    """
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+    # Seeded AND on one thread: open3d's RANSAC runs hypotheses on TBB threads, whose share of the random
+    # draws depends on scheduling, so a seeded multi-threaded run differs from process to process.
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        o3d.utility.random.seed(int(seed))
+        _model, inliers = cloud.segment_plane(distance_threshold=float(distance_m), ransac_n=3,
+                                              num_iterations=int(iterations))  # fmt: skip
+    finally:
+        o3d.utility.set_max_threads(threads)
+    return np.asarray(inliers, dtype=np.int64)
+
+
+def fit_plane(
+    points_vehicle: np.ndarray,
+    region: Region,
+    cfg: FitPlanesConfig,
+    timestamp_us: int,
+    distance_m: float | None = None,
+) -> Fit:
+    """Fit the road plane to candidate points of one frame and check it.
+
+    Args:
+        points_vehicle: (N, 3) float64 candidates in the frame's ``vehicle`` frame, metres.
+        region: the reference camera (for the height check).
+        cfg: thresholds and seed.
+        timestamp_us: the frame (seeds the subsample).
+        distance_m: inlier distance of RANSAC and of the refit (default ``cfg.ransac_distance_m``).
+
+    Returns:
+        The fit; ``reason`` is ``too_few_points``, ``too_few_inliers``, ``degenerate``, ``tilt`` or ``height``
+        when it fails (the plane is then None).
+    """
+    pts = np.asarray(points_vehicle, dtype=np.float64)
+    dist_m = cfg.ransac_distance_m if distance_m is None else float(distance_m)
+    n = pts.shape[0]
+    if n < max(3, cfg.min_inliers):
+        return Fit(None, TOO_FEW_POINTS, 0, float("nan"), n)
+    sub = _subsample(n, cfg.max_points, cfg.seed, timestamp_us)
+    sample = pts if sub is None else pts[sub]
+    idx = _ransac_inliers(sample, dist_m, cfg.ransac_iterations, cfg.seed)
+    if idx.size < max(3, cfg.min_inliers):
+        return Fit(None, TOO_FEW_INLIERS, int(idx.size), float("nan"), n)
+    try:
+        plane = fit_plane_least_squares(sample[idx], up_hint=_UP)
+        dist = plane.height_of(pts)
+        inl = np.abs(dist) <= dist_m
+        if int(inl.sum()) >= 3:
+            plane = fit_plane_least_squares(pts[inl], up_hint=_UP)
+            dist = plane.height_of(pts)
+            inl = np.abs(dist) <= dist_m
+    except ShapeError:
+        return Fit(None, DEGENERATE, int(idx.size), float("nan"), n)
+    count = int(inl.sum())
+    rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if count else float("nan")
+    height = float(plane.height_of(region.centre[None, :])[0])
+    if count < cfg.min_inliers:
+        return Fit(None, TOO_FEW_INLIERS, count, rmse, n, height)
+    if np.degrees(plane_tilt_rad(plane, _UP)) > cfg.max_tilt_deg:
+        return Fit(None, TILT, count, rmse, n, height)
+    if abs(height - region.mounting_height_m) > cfg.max_height_error_m:
+        return Fit(None, HEIGHT, count, rmse, n, height)
+    return Fit(plane, None, count, rmse, n, height)
+
+
+def plane_to_world(plane_vehicle: Plane, world_from_vehicle: np.ndarray) -> Plane:
+    """A ``vehicle`` plane in ``world``: ``m = R n``, ``e = e_v + m · t`` (float64)."""
+    pose = np.asarray(world_from_vehicle, dtype=np.float64)
+    m = pose[:3, :3] @ plane_vehicle.normal
+    m = m / np.linalg.norm(m)
+    return Plane(normal=m, offset_m=float(plane_vehicle.offset_m + m @ pose[:3, 3]))
+
+
+def plane_to_vehicle(plane_world: Plane, world_from_vehicle: np.ndarray) -> Plane:
+    """A ``world`` plane in ``vehicle``: ``n = Rᵀ m``, ``e_v = e - m · t`` (float64)."""
+    pose = np.asarray(world_from_vehicle, dtype=np.float64)
+    n = pose[:3, :3].T @ plane_world.normal
+    n = n / np.linalg.norm(n)
+    return Plane(normal=n, offset_m=float(plane_world.offset_m - plane_world.normal @ pose[:3, 3]))
+
+
+def fit_with_prior(
+    region_points: np.ndarray, prior_vehicle: Plane, region: Region, cfg: FitPlanesConfig, timestamp_us: int
+) -> Fit:
+    """Fit an unlabelled frame: candidates within ``prior_band_m`` of the prior, then ``prior_refits`` rounds of
+    re-selecting within the band of the latest plane and fitting again (the last successful fit wins).
+
+    RANSAC uses the tighter ``prior_ransac_distance_m`` here: without labels the band holds curbs, verges and
+    sidewalks 10-20 cm above the road, and a 5 cm inlier distance lets a plane tilted by ~0.5 degrees take a
+    15 m wide road *and* a verge beside it.
+
+    Args:
+        region_points: (N, 3) float64 ``vehicle`` points of the region ahead (any label).
+        prior_vehicle: the prior plane in this frame's ``vehicle`` frame.
+    """
+    band = np.abs(prior_vehicle.height_of(region_points)) <= cfg.prior_band_m
+    fit = fit_plane(region_points[band], region, cfg, timestamp_us, cfg.prior_ransac_distance_m)
+    for _ in range(cfg.prior_refits):
+        if fit.plane is None:
+            break
+        band = np.abs(fit.plane.height_of(region_points)) <= cfg.prior_band_m
+        again = fit_plane(region_points[band], region, cfg, timestamp_us, cfg.prior_ransac_distance_m)
+        if not again.ok:
+            break
+        fit = again
+    return fit
+
+
+# ----------------------------------------------------------------------------------------------------------
+# One segment
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Frame:
+    timestamp_us: int
+    labelled: bool
+    points: np.ndarray  # (N, 3) float64 vehicle
+    label: np.ndarray  # (N,) int8
+
+
+def _read_lidar(path: Path, segment: str) -> list[_Frame]:
+    try:
+        pf = pq.ParquetFile(path)
+        frames = []
+        for g in range(pf.metadata.num_row_groups):
+            table = pf.read_row_group(g, columns=["timestamp_us", "labelled", "points_vehicle", "label"])
+            stamps = table.column("timestamp_us").to_pylist()
+            labelled = table.column("labelled").to_pylist()
+            points = table.column("points_vehicle").combine_chunks()
+            labels = table.column("label").combine_chunks()
+            for i, t in enumerate(stamps):
+                p = points[i].values.to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, 3)
+                lab = labels[i].values.to_numpy(zero_copy_only=False).astype(np.int8)
+                if lab.shape[0] != p.shape[0]:
+                    raise InputError(f"frame {t}: {p.shape[0]} points but {lab.shape[0]} labels", segment=segment,
+                                     path=str(path))  # fmt: skip
+                frames.append(_Frame(int(t), bool(labelled[i]), p, lab))
+        pf.close()
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise InputError(f"cannot read the extracted LiDAR ({exc})", segment=segment, path=str(path)) from exc
+    return sorted(frames, key=lambda f: f.timestamp_us)
+
+
+def _read_vehicle_poses(path: Path, segment: str) -> dict[int, np.ndarray]:
+    try:
+        table = pq.read_table(path, columns=["timestamp_us", "world_from_vehicle"])
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise InputError(f"cannot read the extracted poses ({exc})", segment=segment, path=str(path)) from exc
+    stamps = table.column("timestamp_us").to_pylist()
+    values = table.column("world_from_vehicle").to_pylist()
+    out: dict[int, np.ndarray] = {}
+    for t, v in zip(stamps, values, strict=True):
+        if t not in out and v is not None:
+            out[int(t)] = np.asarray(v, dtype=np.float64).reshape(4, 4)
+    return out
+
+
+def _marker_digest(extract_unit: Path) -> str:
+    """Digest of the extract unit's marker: a changed extract output makes a fit-planes unit stale."""
+    return hashlib.sha256((extract_unit / MARKER).read_bytes()).hexdigest()[:16]
+
+
+def _planes_table(rows: Sequence[dict[str, Any]]) -> pa.Table:
+    cols = {name: [r[name] for r in rows] for name in PLANES_SCHEMA.names}
+    return pa.table({k: pa.array(v, type=PLANES_SCHEMA.field(k).type) for k, v in cols.items()}, schema=PLANES_SCHEMA)
+
+
+def _reference_cameras(info: Mapping[str, Any]) -> tuple[dict[int, int], int]:
+    """``target_us -> camera`` (the lowest camera id targeting it) and the default camera of other frames."""
+    by_target: dict[int, int] = {}
+    for cam, target, _source in info["plan"]["pairs"]:
+        by_target[int(target)] = min(int(cam), by_target.get(int(target), int(cam)))
+    cams = info.get("sampling_cameras") or sorted(int(c) for c in info["cameras"])
+    default = 1 if 1 in cams else int(min(cams))
+    return by_target, default
+
+
+def _fit_segment(config: FitPlanesConfig, task: SegmentTask) -> dict[str, Any]:
+    source = Path(config.out) / EXTRACT / task.split / task.segment
+    unit = unit_dir(config.out, task.split, task.segment)
+    digest = _marker_digest(source)
+    if is_done(unit):
+        marker = read_marker(unit)
+        if marker.get("extract_marker") == digest:
+            return marker
+        (unit / MARKER).unlink()  # extract was redone since: this unit is stale
+    reset_unit(unit)
+
+    info = read_json(source / "segment.json")
+    poses = _read_vehicle_poses(source / "poses.parquet", task.segment)
+    frames = _read_lidar(source / "lidar.parquet", task.segment)
+    ref_of_target, default_camera = _reference_cameras(info)
+    regions = {int(c): Region.of(np.asarray(cal["vehicle_from_cam"]).reshape(4, 4))
+               for c, cal in info["cameras"].items()}  # fmt: skip
+    prior_of = {int(t): int(p) for t, p in (info.get("prior_of") or {}).items()}
+    labelled_stamps = [f.timestamp_us for f in frames if f.labelled]
+    road = np.asarray(config.road_classes, dtype=np.int8)
+
+    world_planes: dict[int, Plane] = {}
+    rows: dict[int, dict[str, Any]] = {}
+    # Labelled frames first: the unlabelled ones lean on their planes.
+    order = [f for f in frames if f.labelled] + [f for f in frames if not f.labelled]
+    for frame in tqdm(order, desc=f"{task.segment[:24]} planes", unit="frame", leave=False, disable=None):
+        t = frame.timestamp_us
+        camera = ref_of_target.get(t, default_camera)
+        region = regions[camera]
+        pose = poses.get(t)
+        if pose is None:
+            raise InputError(f"frame {t} has LiDAR but no pose in poses.parquet", segment=task.segment,
+                             path=str(source / "poses.parquet"))  # fmt: skip
+        prior_t = None
+        if frame.labelled:
+            method = LABELLED
+        else:
+            prior_t = prior_of.get(t)
+            if prior_t is None and labelled_stamps:
+                prior_t = int(min(labelled_stamps, key=lambda s: (abs(s - t), s)))
+            if prior_t is not None and prior_t in world_planes:
+                method = PRIOR_LABELLED
+            else:
+                method, prior_t = PRIOR_GROUND, None
+        if frame.points.shape[0] == 0:
+            fit = Fit(None, NO_LIDAR, 0, float("nan"), 0)
+        else:
+            in_region = region.mask(frame.points, config.ahead_m, config.lateral_m)
+            if method == LABELLED:
+                fit = fit_plane(frame.points[in_region & np.isin(frame.label, road)], region, config, t)
+            else:
+                if method == PRIOR_LABELLED:
+                    prior = plane_to_vehicle(world_planes[prior_t], pose)
+                else:
+                    prior = Plane(normal=_UP, offset_m=0.0)  # the ground under the car
+                fit = fit_with_prior(frame.points[in_region], prior, region, config, t)
+        world = plane_to_world(fit.plane, pose) if fit.plane is not None else None
+        if world is not None and frame.labelled:
+            world_planes[t] = world
+        rows[t] = {
+            "timestamp_us": t,
+            "ok": fit.ok,
+            "reason": fit.reason,
+            "normal_world": None if world is None else [float(x) for x in world.normal],
+            "offset_m": None if world is None else float(world.offset_m),
+            "inliers": int(fit.inliers),
+            "rmse_m": None if not np.isfinite(fit.rmse_m) else float(fit.rmse_m),
+            "method": method,
+            "prior_timestamp_us": prior_t,
+            "candidates": int(fit.candidates),
+            "camera": int(camera),
+            "camera_height_m": None if not np.isfinite(fit.camera_height_m) else float(fit.camera_height_m),
+        }
+
+    table = _planes_table([rows[t] for t in sorted(rows)])
+    path = unit / "planes.parquet"
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd", compression_level=3)
+    methods: dict[str, int] = {}
+    attempts: dict[str, int] = {}
+    failed: dict[str, int] = {}
+    for r in rows.values():
+        attempts[r["method"]] = attempts.get(r["method"], 0) + 1
+        if r["ok"]:
+            methods[r["method"]] = methods.get(r["method"], 0) + 1
+        else:
+            failed[r["reason"]] = failed.get(r["reason"], 0) + 1
+    marker = {
+        "bytes": {"planes.parquet": path.stat().st_size},
+        "frames": len(rows),
+        "ok": sum(methods.values()),
+        "methods": dict(sorted(methods.items())),
+        "attempts": dict(sorted(attempts.items())),
+        "failed": dict(sorted(failed.items())),
+        "extract_marker": digest,
+    }
+    mark_done(unit, marker)
+    return marker
+
+
+def tasks_of(out: str | Path, segments: Sequence[str] = ()) -> list[SegmentTask]:
+    """Every segment ``extract`` completed under ``OUT/extract`` (splits in Waymo order, segments sorted),
+    only those named in ``segments`` when given.
+
+    Raises:
+        StageError: ``OUT/extract`` does not exist, or a named segment was not extracted.
+    """
+    root = Path(out) / EXTRACT
+    if not root.is_dir():
+        raise StageError(f"{root}: not found (run 'rp2build extract' first)")
+    known = [s for s in SPLITS if (root / s).is_dir()]
+    others = sorted(d.name for d in root.iterdir() if d.is_dir() and d.name[0] not in "_." and d.name not in SPLITS)
+    tasks = []
+    for split in [*known, *others]:
+        for d in sorted((root / split).iterdir()):
+            if d.is_dir() and not d.name.startswith("."):
+                if is_done(d):
+                    tasks.append(SegmentTask(split, d.name))
+                else:
+                    tqdm.write(f"rp2build fit-planes: {split}/{d.name}: extract did not complete; skipped")
+    if segments:
+        missing = sorted(set(segments) - {t.segment for t in tasks})
+        if missing:
+            raise StageError(f"--segments: {', '.join(missing)} not extracted under {root}")
+        tasks = [t for t in tasks if t.segment in set(segments)]
+    return tasks
+
+
+def run(config: FitPlanesConfig) -> int:
+    """Fit the planes of every extracted segment into ``OUT/fit_planes``; 1 when some segment failed, else 0.
+
+    Resumable: a segment whose marker exists (and matches the extract output it was made from) is skipped.
+    """
+    tasks = tasks_of(config.out, config.segments)
+    out = stage_dir(config.out)
+    write_json(out / "_CONFIG.json", config_as_dict(config))
+    results = run_segments(STAGE, out, tasks, lambda task: _fit_segment(config, task))
+    failed = [r for r in results if not r.ok]
+    ok = [r.info for r in results if r.ok]
+    total = sum(i.get("frames", 0) for i in ok)
+    fitted = sum(i.get("ok", 0) for i in ok)
+    tqdm.write(f"rp2build fit-planes: {fitted} of {total} frame(s) fitted in {len(ok)} segment(s); "
+               f"failures {json.dumps(_sum_counts(i.get('failed', {}) for i in ok), sort_keys=True)}")  # fmt: skip
+    if failed:
+        tqdm.write(f"rp2build fit-planes: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})")
+    return 1 if failed else 0
+
+
+def _sum_counts(dicts: Any) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + int(v)
+    return dict(sorted(out.items()))

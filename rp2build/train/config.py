@@ -1,0 +1,128 @@
+"""Typed configs of the bundled trainer, the evaluation, the previews and ``check-shards``.
+
+One command = one frozen dataclass here + one ``run(config)``; the CLI builds ``--field-name`` options from the
+fields (``metadata["help"]``) and fills them from a pipeline file's ``[train]`` / ``[eval]`` / ``[preview]``
+table when ``--config`` is given. Every config is flat (no nested tables), so option names never clash.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+
+def _f(default: Any, help: str) -> Any:  # noqa: A002 - argparse's word
+    if isinstance(default, list | dict):
+        raise TypeError("use tuples for sequence defaults")
+    return field(default=default, metadata={"help": help})
+
+
+def _req(help: str) -> Any:  # noqa: A002
+    return field(metadata={"help": help})
+
+
+ModelName = Literal["rpanet", "gammanet"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """``rp2build train``: fit RPANet (or the GammaNet baseline) on a split manifest of a built dataset.
+
+    Convention: the network sees the images resized by ``scale`` (pixel centres: ``u' = (u + 0.5) s - 0.5``),
+    with ``K`` scaled to match; gamma is resolution independent. Same config and seed, same weights.
+    """
+
+    data: str = _req("output folder of a built dataset (holds dataset.json, splits/, samples/)")
+    split: str = _f("train", "manifest to train on (splits/<split>.jsonl)")
+    run_dir: str = _f("", "folder for checkpoints and logs (default: <data>/train/<model>)")
+    model: ModelName = _f(
+        "rpanet", "rpanet: shared encoder + local cross-attention; gammanet: the stacked pair, no attention"
+    )
+    scale: float = _f(0.25, "image scale seen by the network (0.25: 960x512 -> 240x128)")
+    channels: int = _f(32, "feature channels of the encoder at 1/2 resolution (doubled at 1/4 and below)")
+    attention_field: int = _f(9, "k of the k x k attention field (odd)")
+    attention_dilation: int = _f(1, "dilation of the attention field, feature pixels")
+    attention_dim: int = _f(16, "channels of Q and K in the cross-attention")
+    relative_embedding: bool = _f(True, "add the learnable relative embedding r to the attended values")
+    stop_gradient: bool = _f(True, "stop the gradient on the features of the warped source (the paper's 'DE')")
+    steps: int = _f(600, "optimiser steps")
+    batch_size: int = _f(4, "samples per step")
+    lr: float = _f(1e-3, "Adam learning rate (beta1 0.9, beta2 0.999)")
+    lr_drop_at: float = _f(0.7, "divide the learning rate by 10 after this fraction of the steps (1: never)")
+    weight_sparse: float = _f(1.0, "lambda_s: sparse L1 on gamma at ground-truth cells")
+    weight_photo: float = _f(1.0, "lambda_p: photometric loss between I_t and I_s^w sampled at p_t + u_res")
+    weight_smooth: float = _f(0.05, "lambda_sm: second-order edge-aware smoothness of u_res (pixels)")
+    ssim_alpha: float = _f(0.85, "alpha of the photometric loss: alpha (1 - SSIM) / 2 + (1 - alpha) L1")
+    smooth_beta: float = _f(10.0, "beta of the edge weights exp(-beta |grad I_t|) of the smoothness loss")
+    gamma_clip: float = _f(1.0, "the losses clamp gamma to [-clip, clip] before computing the residual flow")
+    seed: int = _f(0, "seed of the initial weights and of the sample order")
+    threads: int = _f(2, "torch CPU threads")
+    workers: int = _f(0, "DataLoader worker processes (0: decode in the main process)")
+    cache: bool = _f(True, "keep decoded, resized samples in memory after their first use")
+    limit: int = _f(0, "use only the first N samples of the manifest (0: all)")
+    log_every: int = _f(10, "write the running losses to log.jsonl every N steps")
+    checkpoint_every: int = _f(200, "write last.pt every N steps (and at the end)")
+    resume: bool = _f(True, "continue from <run_dir>/last.pt when it exists and its config matches")
+    progress: bool = _f(True, "show a progress bar with the running losses")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """``rp2build eval``: the paper's metrics of one method on one split.
+
+    Convention: metrics are computed at the sparse ground-truth points of the stored (full) resolution; a
+    checkpoint's gamma map is sampled bilinearly at those points; depth and height come from gamma with the
+    stored plane (``Z = d_t / (gamma + n_t . K^-1 p)``, ``h = gamma Z``).
+    """
+
+    data: str = _req("output folder of a built dataset")
+    split: str = _f("val", "manifest to evaluate (splits/<split>.jsonl)")
+    method: Literal["checkpoint", "zero", "geometry"] = _f(
+        "checkpoint", "checkpoint: a trained network (--checkpoint); zero: gamma = 0; geometry: DIS flow -> gamma"
+    )
+    checkpoint: str = _f("", "checkpoint of 'rp2build train' (last.pt); implies --method checkpoint")
+    name: str = _f("", "label of the method in tables and file names (default: the model or method name)")
+    out_dir: str = _f("", "folder of the metrics (default: <data>/eval/<split>)")
+    height_bins_m: tuple[float, ...] = _f((0.1, 0.3, 0.5, 1.0), "height MAE over points with h below each")
+    depth_bins_m: tuple[float, ...] = _f((30.0, 50.0, 80.0), "depth MAE over points with d below each")
+    min_depth_m: float = _f(1e-3, "predicted and ground-truth depths are clipped to [min, max]")
+    max_depth_m: float = _f(80.0, "only points closer than this count; predictions are capped here")
+    dis_preset: Literal["ultrafast", "fast", "medium"] = _f("medium", "geometry: cv2.DISOpticalFlow preset")
+    batch_size: int = _f(4, "checkpoint: samples per forward pass")
+    threads: int = _f(2, "torch CPU threads")
+    limit: int = _f(0, "evaluate only the first N samples of the manifest (0: all)")
+    progress: bool = _f(True, "show a progress bar")
+
+
+@dataclass(frozen=True)
+class PreviewConfig:
+    """``rp2build preview``: PNG panels of samples and ``OUT/dataset.md``, the dataset card."""
+
+    out: str = _req("output folder of a built dataset")
+    sample: tuple[str, ...] = _f((), "sample ids to draw (default: --count samples of each split, evenly spaced)")
+    count: int = _f(3, "samples per split manifest drawn when no --sample is given")
+    splits: tuple[str, ...] = _f(("train", "val"), "manifests the card counts and the previews draw from")
+    densify_radius_px: float = _f(
+        6.0, "the reconstruction spreads each ground-truth gamma this far (pixels); farther pixels keep gamma = 0"
+    )
+    card: bool = _f(True, "also write OUT/dataset.md and its histograms")
+
+
+@dataclass(frozen=True)
+class CheckShardsConfig:
+    """``check-shards``: train RPANet and GammaNet, evaluate them with both baselines, check the margins."""
+
+    data: str = _req("output folder of a built dataset with train and val manifests")
+    out_dir: str = _f("", "folder of the runs and the report (default: <data>/check_shards)")
+    models: tuple[str, ...] = _f(("rpanet", "gammanet"), "networks to train and evaluate")
+    steps: int = _f(600, "optimiser steps per network")
+    batch_size: int = _f(4, "samples per step")
+    scale: float = _f(0.25, "image scale seen by the networks")
+    seed: int = _f(0, "seed of the training runs")
+    train_split: str = _f("train", "manifest to train on")
+    val_split: str = _f("val", "manifest to evaluate on (held-out segments)")
+    min_gain: float = _f(
+        0.2, "rpanet must beat --method zero by this fraction on height MAE (h<1 m) and depth MAE (d<30 m)"
+    )
+    limit_val: int = _f(0, "evaluate only the first N validation samples (0: all)")
+    progress: bool = _f(True, "show progress bars")

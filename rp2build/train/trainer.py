@@ -1,0 +1,279 @@
+"""``rp2build train``: Adam on the paper's losses over a split manifest, checkpoints, a progress bar, seeded.
+
+Writes into ``run_dir`` (default ``<data>/train/<model>``):
+
+- ``last.pt``: model weights, optimiser state, step, the resolved config and the :class:`ModelSpec`
+  (written atomically every ``checkpoint_every`` steps and at the end; a rerun resumes from it, a finished run
+  is not redone);
+- ``log.jsonl``: the mean losses of every ``log_every`` steps;
+- ``summary.json``: the losses of a fixed probe batch (the first samples of the split) before training and
+  after, and the wall time. At step 0 the network predicts gamma = 0, so the probe's photometric loss at
+  the start is the error of the homography alone; it must fall as gamma is learnt.
+
+Convention: the sample order is a function of the seed and the step only (epoch ``e`` is
+``randperm(n, seed, e)``), so a resumed run sees the batches an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rp2build.config import config_as_dict
+from rp2build.errors import ConfigError, StageError
+from rp2build.io.atomic import atomic_path, write_json
+from rp2build.train.config import TrainConfig
+from rp2build.train.dataset import ParallaxDataset, collate
+from rp2build.train.losses import LossWeights, total_loss
+from rp2build.train.models import ModelSpec, make_model
+
+#: Fields of TrainConfig that may change between a run and its resumption.
+_RESUMABLE = frozenset({"steps", "progress", "resume", "checkpoint_every", "log_every", "workers", "cache", "threads"})
+#: Samples in the probe batch of summary.json.
+PROBE_SAMPLES = 8
+LOSS_NAMES = ("total", "sparse", "photo", "smooth")
+
+
+def model_spec(config: TrainConfig) -> ModelSpec:
+    return ModelSpec(
+        model=config.model,
+        channels=config.channels,
+        attention_field=config.attention_field,
+        attention_dilation=config.attention_dilation,
+        attention_dim=config.attention_dim,
+        relative_embedding=config.relative_embedding,
+        stop_gradient=config.stop_gradient,
+    )
+
+
+def loss_weights(config: TrainConfig) -> LossWeights:
+    return LossWeights(
+        sparse=config.weight_sparse,
+        photo=config.weight_photo,
+        smooth=config.weight_smooth,
+        alpha=config.ssim_alpha,
+        beta=config.smooth_beta,
+        gamma_clip=config.gamma_clip,
+    )
+
+
+def default_run_dir(config: TrainConfig) -> Path:
+    return Path(config.run_dir) if config.run_dir else Path(config.data) / "train" / config.model
+
+
+class BatchOrder:
+    """Indices of the batch of step ``k``: a stream of per-epoch permutations, cut into batches.
+
+    Convention: position ``i`` of the stream is sample ``perm_e[i % n]`` with ``e = i // n`` and
+    ``perm_e = torch.randperm(n)`` under ``torch.Generator().manual_seed(seed * 1_000_003 + e)``.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        if n <= 0 or batch_size <= 0:
+            raise StageError(f"cannot batch {n} samples in batches of {batch_size}")
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self._perms: dict[int, list[int]] = {}
+
+    def _perm(self, epoch: int) -> list[int]:
+        if epoch not in self._perms:
+            gen = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+            self._perms = {epoch: torch.randperm(self.n, generator=gen).tolist()}
+        return self._perms[epoch]
+
+    def batch(self, step: int) -> list[int]:
+        first = step * self.batch_size
+        return [self._perm(i // self.n)[i % self.n] for i in range(first, first + self.batch_size)]
+
+
+class _StepSampler(torch.utils.data.Sampler):
+    """Batches of steps ``start .. stop - 1`` (a batch sampler for a DataLoader with workers)."""
+
+    def __init__(self, order: BatchOrder, start: int, stop: int):
+        self.order, self.start, self.stop = order, start, stop
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.start, self.stop):
+            yield self.order.batch(step)
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+
+def _resolved(config: TrainConfig) -> dict[str, Any]:
+    return config_as_dict(config)
+
+
+def _check_resumable(saved: dict[str, Any], config: TrainConfig, path: Path) -> None:
+    now = _resolved(config)
+    diff = sorted(k for k in now if k not in _RESUMABLE and saved.get(k) != now[k])
+    if diff:
+        raise ConfigError(
+            f"{path}: the checkpoint was trained with other settings ({', '.join(diff)}); "
+            "use another --run-dir or --no-resume"
+        )
+
+
+def save_checkpoint(path: Path, model: torch.nn.Module, optimiser: Any, step: int, config: TrainConfig) -> None:
+    """Write a checkpoint atomically."""
+    state = {
+        "step": step,
+        "model": model.state_dict(),
+        "optimiser": optimiser.state_dict() if optimiser is not None else None,
+        "config": _resolved(config),
+        "spec": model_spec(config).as_dict(),
+        "format": "rp2build.train/1",
+    }
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_model(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """A trained network (eval mode) and its checkpoint dict (``config``, ``spec``, ``step``).
+
+    Raises:
+        StageError: the file is missing or not a checkpoint of ``rp2build train``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StageError(f"checkpoint {path}: not found")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or state.get("format") != "rp2build.train/1":
+        raise StageError(f"checkpoint {path}: not a checkpoint of 'rp2build train'")
+    model = make_model(ModelSpec(**state["spec"]))
+    model.load_state_dict(state["model"])
+    model.eval()
+    return model, state
+
+
+def _batches(dataset: ParallaxDataset, order: BatchOrder, start: int, stop: int, workers: int) -> Iterator[dict]:
+    if workers <= 0:
+        for step in range(start, stop):
+            yield collate([dataset[i] for i in order.batch(step)])
+        return
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=_StepSampler(order, start, stop), collate_fn=collate, num_workers=workers
+    )
+    yield from loader
+
+
+@torch.no_grad()
+def probe_losses(model: torch.nn.Module, batch: dict, weights: LossWeights) -> dict[str, float]:
+    """The losses of ``model`` on one batch, as floats (no gradient)."""
+    was_training = model.training
+    model.eval()
+    losses = total_loss(model(batch["image_target"], batch["image_source_warped"]), batch, weights)
+    model.train(was_training)
+    return {k: float(v) for k, v in losses.items()}
+
+
+def train(config: TrainConfig) -> dict[str, Any]:
+    """Train (or resume) a network; returns the summary (also written to ``<run_dir>/summary.json``)."""
+    torch.set_num_threads(max(1, config.threads))
+    if config.steps < 0 or config.batch_size <= 0:
+        raise ConfigError(f"steps must be >= 0 and batch_size > 0, got {config.steps} and {config.batch_size}")
+    run_dir = default_run_dir(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    dataset = ParallaxDataset(config.data, config.split, config.scale, limit=config.limit, cache=config.cache)
+    if len(dataset) == 0:
+        raise StageError(f"{config.data}: split {config.split!r} has no samples")
+    weights = loss_weights(config)
+    torch.manual_seed(config.seed)
+    model = make_model(model_spec(config))
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, betas=(0.9, 0.999))
+    ckpt = run_dir / "last.pt"
+    log_path = run_dir / "log.jsonl"
+    probe = collate([dataset[i] for i in range(min(PROBE_SAMPLES, len(dataset)))])
+
+    start, summary_before = 0, None
+    if config.resume and ckpt.is_file():
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        _check_resumable(state["config"], config, ckpt)
+        model.load_state_dict(state["model"])
+        if state.get("optimiser") is not None:
+            optimiser.load_state_dict(state["optimiser"])
+        start = int(state["step"])
+        if log_path.is_file():  # drop what a killed run logged after its last checkpoint
+            kept = [x for x in log_path.read_text().splitlines() if x.strip() and json.loads(x)["step"] <= start]
+            log_path.write_text("".join(x + "\n" for x in kept))
+        old = run_dir / "summary.json"
+        if old.is_file():
+            summary_before = json.loads(old.read_text()).get("probe_start")
+    else:
+        log_path.write_text("")
+    if summary_before is None:
+        # Before any step the network predicts gamma = 0 (zero-initialised output), whatever the weights.
+        summary_before = probe_losses(make_model(model_spec(config)), probe, weights)
+
+    stop = max(config.steps, start)
+    drop_step = int(config.lr_drop_at * config.steps)
+    order = BatchOrder(len(dataset), config.batch_size, config.seed)
+    bar = None
+    if config.progress and stop > start:
+        from tqdm import tqdm
+
+        bar = tqdm(total=stop - start, desc=f"train {config.model}", unit="step", dynamic_ncols=True)
+    running: dict[str, float] = {}
+    window: dict[str, float] = {k: 0.0 for k in LOSS_NAMES}
+    window_n = 0
+    t0 = time.monotonic()
+    model.train()
+    for step, batch in enumerate(_batches(dataset, order, start, stop, config.workers), start):
+        lr = config.lr if step < drop_step else config.lr * 0.1
+        for group in optimiser.param_groups:
+            group["lr"] = lr
+        losses = total_loss(model(batch["image_target"], batch["image_source_warped"]), batch, weights)
+        if not torch.isfinite(losses["total"]):
+            raise StageError(f"step {step}: the loss is not finite ({ {k: float(v) for k, v in losses.items()} })")
+        optimiser.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimiser.step()
+        values = {k: float(v.detach()) for k, v in losses.items()}
+        for k, v in values.items():
+            running[k] = v if k not in running else 0.9 * running[k] + 0.1 * v
+            window[k] += v
+        window_n += 1
+        done = step + 1
+        if done % config.log_every == 0 or done == stop:
+            line = {"step": done, "lr": lr, **{k: window[k] / window_n for k in LOSS_NAMES}}
+            with open(log_path, "a", encoding="utf-8") as fh:
+                fh.write(json.dumps(line) + "\n")
+            window, window_n = {k: 0.0 for k in LOSS_NAMES}, 0
+        if done % config.checkpoint_every == 0 and done != stop:
+            save_checkpoint(ckpt, model, optimiser, done, config)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix({k: f"{running[k]:.4f}" for k in LOSS_NAMES})
+    if bar is not None:
+        bar.close()
+    seconds = time.monotonic() - t0
+    if stop > start or not ckpt.is_file():
+        save_checkpoint(ckpt, model, optimiser, stop, config)
+    summary = {
+        "model": config.model,
+        "steps": stop,
+        "steps_this_run": stop - start,
+        "seconds_this_run": round(seconds, 2),
+        "samples": len(dataset),
+        "probe_samples": len(probe["sample_id"]),
+        "probe_start": summary_before,
+        "probe_end": probe_losses(model, probe, weights),
+        "checkpoint": str(ckpt),
+        "config": _resolved(config),
+    }
+    write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def run(config: TrainConfig) -> int:
+    """The ``rp2build train`` command: train, print where the checkpoint is and the probe losses."""
+    summary = train(config)
+    a, b = summary["probe_start"], summary["probe_end"]
+    print(f"checkpoint: {summary['checkpoint']} (step {summary['steps']})")
+    print("probe losses  " + "  ".join(f"{k}: {a[k]:.4f} -> {b[k]:.4f}" for k in LOSS_NAMES))
+    return 0
+

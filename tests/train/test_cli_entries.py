@@ -1,0 +1,66 @@
+"""The command-line entries the lead registers in ``rp2build.cli.COMMANDS`` build and parse (tested here by
+patching them in, so this file documents them)."""
+
+import pytest
+
+from rp2build import cli
+from rp2build.train.config import CheckShardsConfig, EvalConfig, PreviewConfig, TrainConfig
+
+ENTRIES = {
+    "train": cli.Command(
+        "train RPANet (or GammaNet) on a split of a built dataset: Adam, checkpoints, seeded",
+        "rp2build.train.config:TrainConfig",
+        "rp2build.train.trainer:run",
+        "train",
+    ),
+    "eval": cli.Command(
+        "the paper's metrics of a checkpoint, --method zero or --method geometry on a split; table, JSON, Markdown",
+        "rp2build.train.config:EvalConfig",
+        "rp2build.train.evaluate:run",
+        "eval",
+    ),
+    "preview": cli.Command(
+        "PNG panels of samples (source, warped, rebuilt target, target, gamma/height/depth) and OUT/dataset.md",
+        "rp2build.train.config:PreviewConfig",
+        "rp2build.viz.preview:run",
+        positional=("out",),
+    ),
+    "check-shards": cli.Command(
+        "train RPANet and GammaNet, evaluate them with the zero and geometry baselines, check the margins",
+        "rp2build.train.config:CheckShardsConfig",
+        "rp2build.train.check_shards:run",
+    ),
+}
+
+
+@pytest.fixture()
+def commands(monkeypatch):
+    for name, cmd in ENTRIES.items():
+        monkeypatch.setitem(cli.COMMANDS, name, cmd)
+
+
+def test_train_options(commands):
+    cfg = cli.config_from_argv("train", ["--data", "OUT", "--model", "gammanet", "--steps", "5", "--no-cache"])
+    assert cfg == TrainConfig(data="OUT", model="gammanet", steps=5, cache=False)
+
+
+def test_eval_options(commands):
+    cfg = cli.config_from_argv("eval", ["--data", "OUT", "--split", "val", "--method", "geometry"])
+    assert cfg == EvalConfig(data="OUT", split="val", method="geometry")
+    cfg = cli.config_from_argv("eval", ["--data", "OUT", "--checkpoint", "c.pt", "--height-bins-m", "0.2", "2"])
+    assert cfg.checkpoint == "c.pt" and cfg.height_bins_m == (0.2, 2.0)
+
+
+def test_preview_and_check_shards_options(commands):
+    assert cli.config_from_argv("preview", ["OUT", "--sample", "a/FRONT/1"]) == PreviewConfig(
+        out="OUT", sample=("a/FRONT/1",)
+    )
+    cfg = cli.config_from_argv("check-shards", ["--data", "OUT", "--models", "rpanet", "--steps", "10"])
+    assert cfg == CheckShardsConfig(data="OUT", models=("rpanet",), steps=10)
+
+
+def test_help_builds_for_every_entry(commands, capsys):
+    for name in ENTRIES:
+        with pytest.raises(SystemExit):
+            cli.main([name, "--help"])
+        assert "--" in capsys.readouterr().out
