@@ -7,6 +7,7 @@ STAMP := $(VENV)/.rp2build-installed
 MINI := build/mini
 MINI_INPUT := $(MINI)/waymo_v2
 MINI_OUT := $(MINI)/dataset
+BENCH := build/bench
 
 .PHONY: help setup dataset test lint bench clean distclean libusb
 
@@ -14,7 +15,7 @@ help:
 	@echo "make dataset   set up .venv if missing, build the synthetic mini dataset end to end, verify it"
 	@echo "make test      set up .venv if missing, run the test suite"
 	@echo "make lint      ruff check"
-	@echo "make bench     benchmarks (make bench is not built yet)"
+	@echo "make bench     time the build of full-resolution synthetic segments against the codec floor"
 	@echo "make clean     remove build outputs; make distclean also removes .venv"
 
 setup: $(STAMP)
@@ -51,8 +52,10 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# Two full-resolution synthetic segments (FRONT 1920x1280, TOP 64x2650, 40 frames; written once, ~5 min, kept
+# in build/bench/waymo_v2), built stage by stage and end to end with --workers 1 and 2, against the codec floor.
 bench: $(STAMP)
-	@echo "make bench: not built yet (issue 6: bounded memory, workers, codec-floor benchmark)"
+	$(BIN)/python -m rp2build.bench --root $(BENCH) --segments 2 --frames 40 --repeat 3
 
 clean:
 	rm -rf build .pytest_cache .ruff_cache

@@ -27,6 +27,7 @@ class Command:
     run: str  # "module:function"
     section: str | None = None  # table of the pipeline file, None: no --config
     positional: tuple[str, ...] = ()
+    pipeline_field: str | None = None  # a field naming a pipeline file whose shared tables fill nested configs
 
 
 COMMANDS: dict[str, Command] = {
@@ -64,6 +65,13 @@ COMMANDS: dict[str, Command] = {
         "rp2build.stages.pipeline:RunConfig",
         "rp2build.stages.pipeline:run",
         positional=(),
+        pipeline_field="config",
+    ),
+    "export-mcap": Command(
+        "write chosen samples as an MCAP file for Foxglove (images, calibration, ground-truth cloud, transforms)",
+        "rp2build.stages.export_mcap:ExportMcapConfig",
+        "rp2build.stages.export_mcap:run",
+        positional=("dataset",),
     ),
     "verify": Command(
         "check a built dataset against the schema and the geometry identities; non-zero exit on failure",
@@ -86,6 +94,8 @@ def _flat_fields(cls: type) -> list[tuple[tuple[str, ...], dataclasses.Field, An
     out = []
     for f in dataclasses.fields(cls):
         tp = hints[f.name]
+        if f.metadata.get("cli") is False:  # set by the program, not by users
+            continue
         if dataclasses.is_dataclass(tp):
             out += [((f.name, *p), ff, t) for p, ff, t in _flat_fields(tp)]
         else:
@@ -130,7 +140,11 @@ def _build_parser(name: str, cmd: Command) -> tuple[argparse.ArgumentParser, typ
         if leaf in cmd.positional:
             parser.add_argument(leaf, help=help_text, **{k: v for k, v in kwargs.items() if k != "action"})
         else:
-            parser.add_argument(f"--{leaf.replace('_', '-')}", dest=leaf, default=None, help=help_text, **kwargs)
+            # Fields without a default (input and output paths) must come from the command line.
+            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            parser.add_argument(
+                f"--{leaf.replace('_', '-')}", dest=leaf, default=None, help=help_text, required=required, **kwargs
+            )
     return parser, cls
 
 
@@ -165,6 +179,13 @@ def config_from_argv(name: str, argv: Sequence[str]) -> Any:
         values = dict(pipeline.get(cmd.section, {}))
         for f in dataclasses.fields(cls):  # shared tables ([sampling], [scenes]) fill nested configs
             if f.name in pipeline and f.name not in values and isinstance(pipeline[f.name], dict):
+                values[f.name] = pipeline[f.name]
+    elif cmd.pipeline_field is not None:  # `run`: its nested configs ([execution]) from the file it names
+        default = next(f.default for f in dataclasses.fields(cls) if f.name == cmd.pipeline_field)
+        pipeline = load_pipeline(ns.get(cmd.pipeline_field) or default)
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(hints[f.name]) and isinstance(pipeline.get(f.name), dict):
                 values[f.name] = pipeline[f.name]
     flat = {k: (tuple(v) if isinstance(v, list) else v) for k, v in ns.items() if v is not None}
     return build_config(cls, _merge(values, _nest(cls, flat)))

@@ -47,12 +47,117 @@ class SamplingConfig:
 
 
 @dataclass(frozen=True)
+class McapConfig:
+    """``[extract.mcap]`` (or ``[mcap]``): how the MCAP source maps a recording's topics and frames to ours.
+
+    Used when ``extract``'s input is a ``.mcap`` file or a folder of them (``rp2build.sources.mcap``). Frames
+    follow REP 103 / REP 105: ``base_frame`` x forward, y left, z up; ``world_frame`` (odom or map) z up; the
+    frame of a camera message is its optical frame (``*_optical_frame``: x right, y down, z forward).
+    """
+
+    image_topics: tuple[str, ...] = _f(
+        ("/camera/front/image_raw/compressed",),
+        "compressed image topic of each camera, in the order of camera_ids "
+        "(sensor_msgs/msg/CompressedImage or foxglove.CompressedImage)",
+    )
+    camera_info_topics: tuple[str, ...] = _f(
+        ("/camera/front/camera_info",),
+        "calibration topic of each camera, same order (sensor_msgs/msg/CameraInfo or foxglove.CameraCalibration)",
+    )
+    camera_ids: tuple[int, ...] = _f(
+        (1,), "CameraName id given to each image topic (FRONT=1 ...); the first camera's images are the frames"
+    )
+    points_topic: str = _f(
+        "/lidar/top/points", "point cloud topic (sensor_msgs/msg/PointCloud2 or foxglove.PointCloud), read as laser TOP"
+    )
+    pose_topic: str = _f(
+        "/odom",
+        "ego pose topic (nav_msgs/msg/Odometry, foxglove.PoseInFrame or foxglove.Odometry); "
+        "empty: world_frame <- base_frame from the transforms of tf_topics",
+    )
+    tf_topics: tuple[str, ...] = _f(
+        ("/tf",), "time-varying transform topics (tf2_msgs/msg/TFMessage, foxglove.FrameTransform(s)); interpolated"
+    )
+    tf_static_topics: tuple[str, ...] = _f(
+        ("/tf_static",), "static transform topics (sensor extrinsics), same message types; each edge constant"
+    )
+    world_frame: str = _f("odom", "fixed frame of the ego poses (REP 105: odom or map; z up)")
+    base_frame: str = _f("base_link", "the vehicle frame (REP 103: x forward, y left, z up)")
+    base_height_m: float = _f(
+        0.0, "height of base_frame's origin above the road (0 for a frame on the ground such as base_footprint)"
+    )
+    camera_frames: Literal["optical", "body"] = _f(
+        "optical", "frame of the camera messages: optical (REP 103 *_optical_frame, z forward) or body (x forward)"
+    )
+    point_time_field: str = _f(
+        "t", "per-point time field of the clouds, for motion compensation (absent: every point at the cloud's stamp)"
+    )
+    point_time_unit: Literal["offset_ns", "offset_s", "absolute_ns", "absolute_s"] = _f(
+        "offset_ns", "what point_time_field holds: offset from the cloud's stamp (Ouster ns, Velodyne s) or absolute"
+    )
+    max_cloud_offset_s: float = _f(
+        0.1, "a frame takes the cloud stamped nearest its image, if at most this far (seconds); else it has no LiDAR"
+    )
+    max_camera_offset_s: float = _f(
+        0.05, "another camera's image joins a frame when stamped at most this far from the first camera's (seconds)"
+    )
+    max_pose_gap_s: float = _f(0.5, "interpolate poses only between pose messages at most this far apart (seconds)")
+    max_ground_offset_m: float = _f(
+        0.15, "fail when the road in the first LiDAR frame lies further than this from z = 0 of the vehicle frame "
+        "(base_frame not on the ground and base_height_m unset); 0 disables the check",
+    )
+    use_log_time: bool = _f(False, "time messages by their MCAP log time instead of their header stamp")
+    recording_split: Literal["training", "validation", "testing"] = _f(
+        "training", "split of a single .mcap input and of recordings directly in the input folder "
+        "(recordings in <input>/<split>/ take their folder's split)",
+    )
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """Where and how the segments of a stage run (``rp2build.runner``); shared by every stage and by ``run``.
+
+    How, never what: the output does not depend on these settings (``--workers 4`` writes the same bytes as
+    ``--workers 1``), so they are left out of the saved configs (:func:`config_as_dict`). A pipeline file may
+    hold them in an ``[execution]`` table.
+    """
+
+    workers: int = _f(1, "segments run at a time: 1 runs them in this process, N > 1 in a local process pool")
+    executor: Literal["local", "dask"] = _f(
+        "local", "local: this machine (--workers); dask: the tasks of a Dask distributed cluster (--scheduler)"
+    )
+    scheduler: str = _f("", "Dask scheduler address (tcp://host:8786); empty: a local Dask cluster of --workers")
+    num_shards: int = _f(1, "split the sorted segment list into this many shards (Slurm arrays, Kubernetes jobs)")
+    shard_index: int = _f(0, "run only shard I of --num-shards: segment i of the sorted list goes to shard i mod K")
+    retries: int = _f(2, "rerun a segment whose worker process died (killed, out of memory) up to this often")
+    max_tasks_per_child: int = _f(4, "recycle a pool worker process after this many segments (no leak accumulates)")
+    threads: int = _f(0, "OpenCV and Arrow threads of each worker; 0: the machine's cores divided by --workers")
+    shard_segments: tuple[str, ...] = _f(
+        (), "run only these segments of a shard (set by `rp2build run` for the stages after extract)", cli=False
+    )
+
+    def __post_init__(self) -> None:
+        if min(self.workers, self.num_shards, self.max_tasks_per_child) < 1 or min(self.retries, self.threads) < 0:
+            raise ConfigError(
+                f"[execution]: workers, num_shards and max_tasks_per_child must be >= 1, retries and threads >= 0, "
+                f"got {self.workers}, {self.num_shards}, {self.max_tasks_per_child}, {self.retries} and {self.threads}"
+            )
+        if not 0 <= self.shard_index < self.num_shards:
+            raise ConfigError(f"[execution]: shard_index must be in 0..{self.num_shards - 1}, got {self.shard_index}")
+        if self.scheduler and self.executor != "dask":
+            raise ConfigError("[execution]: --scheduler needs --executor dask")
+
+
+@dataclass(frozen=True)
 class ExtractConfig:
     """``rp2build extract``: per segment, what the later stages need, compact, one folder per segment."""
 
-    input: str = _req("Waymo v2 root (<root>/<split>/<component>/<segment>.parquet); a local path or a URI")
+    input: str = _req(
+        "Waymo v2 root (<root>/<split>/<component>/<segment>.parquet; a local path or a URI), or MCAP recordings: "
+        "a .mcap file or a folder of them (<input>/<split>/*.mcap, <input>/*.mcap)"
+    )
     out: str = _req("output folder of the build")
-    splits: tuple[str, ...] = _f(("training", "validation"), "Waymo split folders to read")
+    splits: tuple[str, ...] = _f(("training", "validation"), "split folders to read (Waymo or MCAP)")
     segments: tuple[str, ...] = _f((), "only these segment names (default: all)")
     lasers: tuple[int, ...] = _f((1,), "Waymo LaserName ids to read (TOP=1; the others are optional)")
     ground_classes: tuple[int, ...] = _f(
@@ -62,6 +167,10 @@ class ExtractConfig:
         16.0, "keep LiDAR points projecting up to this far outside a planned camera's raw image (pixels)"
     )
     sampling: SamplingConfig = field(default_factory=SamplingConfig, metadata={"help": "the pair plan"})
+    execution: ExecutionConfig = field(
+        default_factory=ExecutionConfig, metadata={"help": "where the segments run", "runtime": True}
+    )
+    mcap: McapConfig = field(default_factory=McapConfig, metadata={"help": "MCAP input: topics and frames"})
 
 
 @dataclass(frozen=True)
@@ -83,8 +192,11 @@ class FitPlanesConfig:
     min_inliers: int = _f(200, "a fit with fewer inliers fails")
     max_tilt_deg: float = _f(8.0, "a fit whose normal is further than this from the vehicle's up axis fails")
     max_height_error_m: float = _f(0.3, "a fit whose camera height differs more than this from the mounting fails")
-    seed: int = _f(0, "seed of the RANSAC sampling (open3d) and of the subsample")
+    seed: int = _f(0, "seed of the RANSAC sampling and of the subsample")
     segments: tuple[str, ...] = _f((), "only these segment names (default: every extracted segment)")
+    execution: ExecutionConfig = field(
+        default_factory=ExecutionConfig, metadata={"help": "where the segments run", "runtime": True}
+    )
 
 
 @dataclass(frozen=True)
@@ -129,6 +241,9 @@ class BuildSamplesConfig:
     jpeg_quality: int = _f(95, "JPEG quality of the stored images when image_format = jpeg")
     segments: tuple[str, ...] = _f((), "only these segment names (default: every extracted segment)")
     scenes: SceneRulesConfig = field(default_factory=SceneRulesConfig, metadata={"help": "scene rules"})
+    execution: ExecutionConfig = field(
+        default_factory=ExecutionConfig, metadata={"help": "where the segments run", "runtime": True}
+    )
 
 
 @dataclass(frozen=True)
@@ -233,13 +348,19 @@ def build_config(cls: type, values: dict[str, Any], *, where: str | None = None)
 
 
 def config_as_dict(config: Any) -> dict[str, Any]:
-    """A config as JSON-ready plain data (tuples become lists), for ``dataset.json``."""
+    """A config as JSON-ready plain data (tuples become lists), for ``dataset.json``.
+
+    Fields marked ``runtime`` (the :class:`ExecutionConfig`: how the stage ran, not what it made) are left out,
+    so that the saved configs, like the rest of the output, do not depend on the worker count or the shard.
+    """
 
     def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v) if not f.metadata.get("runtime")}
         if isinstance(v, tuple | list):
             return [plain(x) for x in v]
         if isinstance(v, dict):
             return {k: plain(x) for k, x in v.items()}
         return v
 
-    return plain(dataclasses.asdict(config))
+    return plain(config)

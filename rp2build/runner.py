@@ -1,21 +1,61 @@
 """Where segments run. One task = one segment of one stage; failures are recorded, never swallowed.
 
-``run_segments`` is the single entry point the stages call, so that process pools and Dask can be added behind
-it without touching a stage.
+``run_segments`` is the single entry point the stages call; an :class:`~rp2build.config.ExecutionConfig`
+chooses what runs the tasks behind it:
+
+- ``workers = 1`` (default): this process, one segment after the other;
+- ``workers = N``: a local process pool (``forkserver`` start method with the task's modules preloaded,
+  ``spawn`` where there is no forkserver; never ``fork``, which open3d, OpenCV and pyarrow threads do not
+  survive), at most N segments in flight, a worker recycled after ``max_tasks_per_child`` segments, a worker
+  that dies (killed, out of memory) costs its segment a retry;
+- ``executor = "dask"``: the same tasks on a Dask distributed cluster (``scheduler``, or a local cluster of
+  ``workers`` processes), ``retries`` on the task and as the cluster's allowed failures;
+- ``num_shards = K, shard_index = I``: only the tasks of shard I, for an external scheduler (Slurm arrays,
+  Kubernetes jobs): task i of the list sorted by (split, segment) goes to shard i % K.
+
+Convention: the task function is a module-level callable or a ``functools.partial`` of one (it is pickled
+to the workers); it writes its unit folder and returns the unit's info. Results come back in the order of the
+tasks whatever the executor, failure files are written by this process only, and nothing a task writes
+depends on where it ran: the output of any worker count, executor or sharding is byte-identical.
 """
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing as mp
+import os
+import queue as queue_module
+import signal
+import sys
+import threading
+import time
 import traceback
-from collections.abc import Callable, Sequence
+import uuid
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from tqdm.auto import tqdm
 
-from rp2build.errors import Rp2Error
+from rp2build.config import ExecutionConfig
+from rp2build.errors import Rp2Error, StageError
 from rp2build.io.atomic import write_json
+
+#: Fault injection for tests: ``<stage>:<segment>[:<delay_s>]`` makes the process that runs that segment of
+#: that stage SIGKILL itself ``delay_s`` (default 0.1) seconds into the task, or, with ``RP2BUILD_FAULT_WHEN``
+#: set to a glob pattern, as soon as a path matching it exists (polled every 2 ms): a worker (or, with one
+#: worker, the whole run) dies mid-segment. With ``RP2BUILD_FAULT_ONCE=<path>`` only the first process that
+#: manages to create that file does.
+FAULT_ENV = "RP2BUILD_FAULT_KILL"
+FAULT_WHEN_ENV = "RP2BUILD_FAULT_WHEN"
+FAULT_ONCE_ENV = "RP2BUILD_FAULT_ONCE"
+#: Failure type recorded for a segment whose worker process died more often than ``retries`` allows.
+WORKER_LOST = "WorkerLost"
+_POLL_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -34,8 +74,418 @@ class TaskResult:
     error: str | None = None
 
 
+@dataclass(frozen=True)
+class _Outcome:
+    """What a task hands back to this process (picklable)."""
+
+    ok: bool
+    info: dict[str, Any]
+    error: str | None = None
+    error_type: str | None = None
+    traceback: str | None = None
+
+
 def failure_path(stage_dir: str | Path, task: SegmentTask) -> Path:
     return Path(stage_dir) / "_failed" / f"{task.split}__{task.segment}.json"
+
+
+def shard_record_path(stage_dir: str | Path, num_shards: int, shard_index: int) -> Path:
+    """``<stage_dir>/_shards/<I>-of-<K>.json``: the tasks shard I of K ran (written by :func:`run_segments`)."""
+    return Path(stage_dir) / "_shards" / f"{shard_index}-of-{num_shards}.json"
+
+
+def shard_tasks(tasks: Sequence[SegmentTask], num_shards: int, shard_index: int) -> list[SegmentTask]:
+    """The tasks of shard ``shard_index`` of ``num_shards``, in the order of ``tasks``.
+
+    Convention: task i of ``tasks`` sorted by (split, segment) belongs to shard i % num_shards, so every
+    shard of the same task list agrees on the split without talking to the others.
+    """
+    ordered = sorted(set(tasks), key=lambda t: (t.split, t.segment))
+    mine = {t for i, t in enumerate(ordered) if i % num_shards == shard_index}
+    return [t for t in tasks if t in mine]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The task, wherever it runs
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _inject_fault(stage: str, task: SegmentTask) -> None:
+    spec = os.environ.get(FAULT_ENV, "")
+    parts = spec.split(":")
+    if len(parts) < 2 or parts[0] != stage or parts[1] != task.segment:
+        return
+    once = os.environ.get(FAULT_ONCE_ENV)
+    if once:
+        try:
+            os.close(os.open(once, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            return
+    delay_s = float(parts[2]) if len(parts) > 2 and parts[2] else 0.1
+    pattern = os.environ.get(FAULT_WHEN_ENV)
+
+    def kill() -> None:
+        if pattern:
+            import glob
+
+            deadline = time.monotonic() + 600.0
+            while not glob.glob(pattern) and time.monotonic() < deadline:
+                time.sleep(0.002)
+        else:
+            time.sleep(delay_s)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=kill, daemon=True).start()
+
+
+def _run_task(fn: Callable[[SegmentTask], dict[str, Any]], stage: str, task: SegmentTask) -> _Outcome:
+    """Run one task; an ``Rp2Error`` becomes a failed outcome (other exceptions are bugs and propagate)."""
+    _inject_fault(stage, task)
+    try:
+        info = fn(task)
+    except Rp2Error as exc:
+        return _Outcome(False, {}, str(exc), type(exc).__name__, traceback.format_exc(limit=3))
+    return _Outcome(True, info)
+
+
+def _record(stage: str, stage_dir: str | Path, task: SegmentTask, outcome: _Outcome) -> TaskResult:
+    fail_file = failure_path(stage_dir, task)
+    if outcome.ok:
+        fail_file.unlink(missing_ok=True)
+        return TaskResult(task, True, outcome.info)
+    write_json(
+        fail_file,
+        {"split": task.split, "segment": task.segment, "stage": stage, "error": outcome.error,
+         "type": outcome.error_type, "traceback": outcome.traceback},
+    )  # fmt: skip
+    tqdm.write(f"rp2build {stage}: segment {task.segment} failed: {outcome.error}")
+    return TaskResult(task, False, {}, outcome.error)
+
+
+def _lost(attempts: int) -> _Outcome:
+    return _Outcome(
+        False, {}, f"the worker process died {attempts} time(s) while this segment ran (killed or out of memory; "
+        "with several workers, possibly because of a segment beside it)", WORKER_LOST, None,
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Progress from inside pool workers: the stages' inner tqdm bars report to the parent's frame bar
+# ----------------------------------------------------------------------------------------------------------
+
+_RELAY: Any = None  # in a pool worker: the queue to the parent (None: discard)
+
+
+class _RelayBar:
+    """Stands in for ``tqdm`` inside workers: draws nothing, sends its increments to the parent's frame bar."""
+
+    def __init__(self, iterable: Any = None, *args: Any, **kwargs: Any):
+        self.iterable = iterable
+
+    def __iter__(self) -> Iterator[Any]:
+        for item in self.iterable:
+            yield item
+            self.update(1)
+
+    def update(self, n: float = 1) -> None:
+        if _RELAY is not None and n:
+            with contextlib.suppress(Exception):
+                _RELAY.put(n)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> _RelayBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def __getattr__(self, name: str) -> Callable[..., None]:  # set_postfix, set_description, refresh ...
+        return lambda *a, **k: None
+
+    @staticmethod
+    def write(s: str, file: Any = None, end: str = "\n", nolock: bool = False) -> None:
+        print(s, file=file or sys.stdout, end=end, flush=True)
+
+
+def _install_relay(relay: Any) -> None:
+    """Point the ``tqdm`` of every loaded rp2build module (and of later imports) at :class:`_RelayBar`."""
+    global _RELAY
+    import tqdm.auto as tqdm_auto
+
+    _RELAY = relay
+    original = tqdm_auto.tqdm
+    if original is _RelayBar:
+        return
+    tqdm_auto.tqdm = _RelayBar
+    for name, module in list(sys.modules.items()):
+        if name.startswith("rp2build") and getattr(module, "tqdm", None) is original:
+            module.tqdm = _RelayBar
+
+
+def _init_worker(relay: Any, threads: int) -> None:
+    """Pool worker start: share the cores (OpenCV and Arrow threads) and relay progress to the parent."""
+    try:
+        import cv2
+
+        cv2.setNumThreads(threads)
+    except ImportError:  # pragma: no cover - cv2 is a dependency
+        pass
+    import pyarrow as pa
+
+    pa.set_cpu_count(threads)
+    _install_relay(relay)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+
+
+def _dask_task(fn: Callable[[SegmentTask], dict[str, Any]], stage: str, task: SegmentTask) -> _Outcome:
+    _install_relay(None)  # no bars drawn on the cluster
+    return _run_task(fn, stage, task)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Executors, kept across the run_segments calls of one session (`rp2build run`: one pool for all stages)
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Pool:
+    key: tuple[Any, ...]
+    executor: ProcessPoolExecutor
+    relay: Any
+
+
+_POOL: _Pool | None = None
+_DASK: tuple[tuple[Any, ...], Any, Any] | None = None  # (key, client, cluster or None)
+_SESSIONS = 0
+
+
+def _start_method() -> str:
+    return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+
+
+def _preload(fn: Any, modules: Sequence[str] = ()) -> list[str]:
+    func = getattr(fn, "func", fn)
+    names = ["numpy", "pyarrow.parquet", "cv2", "tqdm.auto", __name__, *modules, getattr(func, "__module__", None)]
+    return [m for m in dict.fromkeys(names) if m and m != "__main__"]
+
+
+def _warm() -> int:
+    return os.getpid()
+
+
+def _local_pool(execution: ExecutionConfig, fn: Any = None, preload: Sequence[str] = ()) -> _Pool:
+    global _POOL
+    key = (execution.workers, execution.max_tasks_per_child)
+    if _POOL is not None and _POOL.key == key:
+        return _POOL
+    _close_pool()
+    method = _start_method()
+    ctx = mp.get_context(method)
+    if method == "forkserver":
+        # Imported once in the forkserver, inherited by every worker it forks (no effect once it runs).
+        ctx.set_forkserver_preload(_preload(fn, preload))
+    relay = ctx.Queue()
+    threads = execution.threads or max(1, (os.cpu_count() or 1) // execution.workers)
+    executor = ProcessPoolExecutor(
+        max_workers=execution.workers, mp_context=ctx, initializer=_init_worker, initargs=(relay, threads),
+        max_tasks_per_child=execution.max_tasks_per_child,
+    )  # fmt: skip
+    _POOL = _Pool(key, executor, relay)
+    return _POOL
+
+
+def _close_pool(kill: bool = False) -> None:
+    global _POOL
+    if _POOL is not None:
+        if kill:  # ProcessPoolExecutor has no public way to stop running tasks
+            for process in list((getattr(_POOL.executor, "_processes", None) or {}).values()):
+                with contextlib.suppress(Exception):
+                    process.terminate()
+        _POOL.executor.shutdown(wait=True, cancel_futures=True)
+        _POOL.relay.close()
+        _POOL = None
+
+
+def _dask_client(execution: ExecutionConfig) -> Any:
+    global _DASK
+    key = (execution.scheduler, execution.workers, execution.retries)
+    if _DASK is not None and _DASK[0] == key:
+        return _DASK[1]
+    _close_dask()
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    if execution.scheduler:
+        client = Client(execution.scheduler, timeout="30s")
+        _DASK = (key, client, None)
+    else:
+        with dask.config.set({"distributed.scheduler.allowed-failures": execution.retries}):
+            cluster = LocalCluster(n_workers=execution.workers, threads_per_worker=1, processes=True,
+                                   dashboard_address=None)  # fmt: skip
+        _DASK = (key, Client(cluster), cluster)
+    return _DASK[1]
+
+
+def _close_dask() -> None:
+    global _DASK
+    if _DASK is not None:
+        _key, client, cluster = _DASK
+        client.close()
+        if cluster is not None:
+            cluster.close()
+        _DASK = None
+
+
+def close() -> None:
+    """Shut down the pool and the Dask client kept by :func:`session` (no-op when there is none)."""
+    _close_pool()
+    _close_dask()
+
+
+@contextlib.contextmanager
+def session(execution: ExecutionConfig | None = None, preload: Sequence[str] = ()) -> Iterator[None]:
+    """Keep the process pool (or Dask client) alive across the :func:`run_segments` calls inside.
+
+    ``rp2build run`` runs its stages in one session: the workers start (and import) once, not once per stage.
+    With a local pool in ``execution``, its workers start now, with the modules ``preload`` names imported
+    (once, in the forkserver), while this process goes on.
+    """
+    global _SESSIONS
+    _SESSIONS += 1
+    if execution is not None and execution.executor == "local" and execution.workers > 1:
+        pool = _local_pool(execution, preload=preload)
+        for _ in range(execution.workers):
+            pool.executor.submit(_warm)
+    try:
+        yield
+    finally:
+        _SESSIONS -= 1
+        if _SESSIONS == 0:
+            close()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# run_segments
+# ----------------------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _threads(threads: int) -> Iterator[None]:
+    """OpenCV and Arrow use ``threads`` threads inside (0: leave them as they are)."""
+    if threads <= 0:
+        yield
+        return
+    import cv2
+    import pyarrow as pa
+
+    before = (cv2.getNumThreads(), pa.cpu_count())
+    cv2.setNumThreads(threads)
+    pa.set_cpu_count(threads)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before[0])
+        pa.set_cpu_count(before[1])
+
+
+def _run_in_process(stage, stage_dir, tasks, fn, execution: ExecutionConfig, bar) -> list[TaskResult]:
+    results = []
+    with _threads(execution.threads):
+        for task in tasks:
+            results.append(_record(stage, stage_dir, task, _run_task(fn, stage, task)))
+            bar.update(1)
+    return results
+
+
+def _drain(relay: Any, frames: Any) -> None:
+    n = 0
+    with contextlib.suppress(queue_module.Empty, OSError, ValueError):
+        while True:
+            n += relay.get_nowait()
+    if n:
+        frames.update(n)
+
+
+def _run_in_pool(stage, stage_dir, tasks, fn, execution: ExecutionConfig, bar) -> list[TaskResult]:
+    pool = _local_pool(execution, fn)
+    frames = tqdm(desc=f"{stage} frames", unit="frame", leave=False, disable=None)
+    results: dict[int, TaskResult] = {}
+    attempts = [0] * len(tasks)
+    todo = deque(range(len(tasks)))
+    running: dict[Future, int] = {}
+    broken = False  # the pool lost a worker: its other futures fail too; a fresh pool once they are back
+    try:
+        while todo or running:
+            while todo and not broken and len(running) < execution.workers:
+                i = todo.popleft()
+                try:
+                    running[pool.executor.submit(_run_task, fn, stage, tasks[i])] = i
+                except BrokenProcessPool:
+                    todo.appendleft(i)
+                    broken = True
+                    break
+            if running:
+                done, _ = wait(list(running), timeout=_POLL_S, return_when=FIRST_COMPLETED)
+            else:
+                done = set()
+            _drain(pool.relay, frames)
+            for future in done:
+                i = running.pop(future)
+                try:
+                    outcome = future.result()
+                except BrokenProcessPool:
+                    broken = True
+                    attempts[i] += 1
+                    if attempts[i] <= execution.retries:
+                        tqdm.write(f"rp2build {stage}: a worker died while segment {tasks[i].segment} ran; "
+                                   f"retry {attempts[i]} of {execution.retries}")  # fmt: skip
+                        todo.appendleft(i)
+                        continue
+                    outcome = _lost(attempts[i])
+                results[i] = _record(stage, stage_dir, tasks[i], outcome)
+                bar.update(1)
+            if broken and not running:  # every future of the broken pool has come back: start a fresh one
+                _close_pool()
+                pool = _local_pool(execution, fn)
+                broken = False
+    except BaseException:
+        _close_pool(kill=True)  # a bug in a task or Ctrl-C: do not leave workers behind
+        raise
+    finally:
+        frames.close()
+    return [results[i] for i in range(len(tasks))]
+
+
+def _run_on_dask(stage, stage_dir, tasks, fn, execution: ExecutionConfig, bar) -> list[TaskResult]:
+    import functools
+
+    from dask.distributed import as_completed
+
+    client = _dask_client(execution)
+    token = uuid.uuid4().hex[:8]
+    keys = [f"rp2build-{stage}-{t.split}-{t.segment}-{token}" for t in tasks]
+    futures = client.map(functools.partial(_dask_task, fn, stage), list(tasks), key=keys, retries=execution.retries,
+                         pure=False)  # fmt: skip
+    index = {f.key: i for i, f in enumerate(futures)}
+    results: dict[int, TaskResult] = {}
+    try:
+        for future in as_completed(futures):
+            i = index[future.key]
+            if future.status == "error":
+                exc = future.exception()
+                if type(exc).__name__ != "KilledWorker":
+                    raise exc  # a bug in the task: as in a local run, it propagates
+                outcome = _lost(execution.retries + 1)
+            else:
+                outcome = future.result()
+            results[i] = _record(stage, stage_dir, tasks[i], outcome)
+            bar.update(1)
+    except BaseException:
+        client.cancel(futures)
+        raise
+    return [results[i] for i in range(len(tasks))]
 
 
 def run_segments(
@@ -43,33 +493,59 @@ def run_segments(
     stage_dir: str | Path,
     tasks: Sequence[SegmentTask],
     fn: Callable[[SegmentTask], dict[str, Any]],
+    execution: ExecutionConfig | None = None,
 ) -> list[TaskResult]:
-    """Run ``fn`` on every task, in order, recording failures under ``<stage_dir>/_failed/``.
+    """Run ``fn`` on every task (of this shard), recording failures under ``<stage_dir>/_failed/``.
 
     Args:
         stage: stage name, for the progress bar and messages.
         stage_dir: the stage's output folder.
         tasks: the segments to run.
-        fn: does one segment (skipping it when its completion marker exists) and returns its info dict.
+        fn: does one segment (skipping it when its completion marker exists) and returns its info dict; a
+            module-level function or a ``functools.partial`` of one unless everything runs in this process.
+        execution: workers, executor, shard (default: one worker, this process, no shards).
 
     Returns:
-        One result per task, in the order of ``tasks``. A task that raised an ``Rp2Error`` has ``ok=False`` and
-        its message in ``error`` (also written to its failure file); other exceptions are bugs and propagate.
+        One result per task of this shard, in the order of ``tasks``. A task that raised an ``Rp2Error`` has
+        ``ok=False`` and its message in ``error`` (also written to its failure file), so has a task whose
+        worker process died more than ``execution.retries`` times (type ``WorkerLost``); a success removes an
+        old failure file. Other exceptions are bugs and propagate.
     """
-    results = []
-    for task in tqdm(tasks, desc=stage, unit="segment", disable=None):
-        fail_file = failure_path(stage_dir, task)
-        try:
-            info = fn(task)
-        except Rp2Error as exc:
-            write_json(
-                fail_file,
-                {"split": task.split, "segment": task.segment, "stage": stage, "error": str(exc),
-                 "type": type(exc).__name__, "traceback": traceback.format_exc(limit=3)},
-            )
-            tqdm.write(f"rp2build {stage}: segment {task.segment} failed: {exc}")
-            results.append(TaskResult(task, False, {}, str(exc)))
-            continue
-        fail_file.unlink(missing_ok=True)
-        results.append(TaskResult(task, True, info))
-    return results
+    execution = execution or ExecutionConfig()
+    tasks = list(tasks)
+    if execution.shard_segments:  # a later stage of a sharded `run`: the segments its extract shard had
+        names = set(execution.shard_segments)
+        tasks = [t for t in tasks if t.segment in names]
+    elif execution.num_shards > 1:
+        tasks = shard_tasks(tasks, execution.num_shards, execution.shard_index)
+    if execution.num_shards > 1:
+        write_json(
+            shard_record_path(stage_dir, execution.num_shards, execution.shard_index),
+            {"num_shards": execution.num_shards, "shard_index": execution.shard_index,
+             "tasks": [[t.split, t.segment] for t in tasks]},
+        )  # fmt: skip
+    bar = tqdm(total=len(tasks), desc=stage, unit="segment", disable=None)
+    try:
+        if execution.executor == "dask":
+            return _run_on_dask(stage, stage_dir, tasks, fn, execution, bar)
+        if execution.workers > 1 and len(tasks) > 0:
+            return _run_in_pool(stage, stage_dir, tasks, fn, execution, bar)
+        return _run_in_process(stage, stage_dir, tasks, fn, execution, bar)
+    finally:
+        bar.close()
+        if _SESSIONS == 0:
+            close()
+
+
+def shard_segments(stage_dir: str | Path, execution: ExecutionConfig) -> list[SegmentTask]:
+    """The tasks the shard of ``execution`` ran in a stage (from its shard record).
+
+    Raises:
+        StageError: that stage has no record of this shard.
+    """
+    path = shard_record_path(stage_dir, execution.num_shards, execution.shard_index)
+    if not path.is_file():
+        raise StageError(f"{path}: no record of shard {execution.shard_index} of {execution.num_shards}")
+    from rp2build.io.atomic import read_json
+
+    return [SegmentTask(split, segment) for split, segment in read_json(path)["tasks"]]

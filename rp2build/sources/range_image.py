@@ -57,6 +57,25 @@ def beam_directions_lidar(inclinations_rad: np.ndarray, azimuths_rad: np.ndarray
     return np.stack(np.broadcast_arrays(np.cos(az) * cos_i, np.sin(az) * cos_i, np.sin(incl)), axis=-1)
 
 
+#: Ray directions in ``vehicle`` per (range image size, inclinations, extrinsic): the last few, 4 MB each for TOP.
+_DIRECTIONS: dict[tuple, np.ndarray] = {}
+_DIRECTIONS_KEPT = 4
+
+
+def _vehicle_directions(height: int, width: int, inclinations: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+    """(H * W, 3) float64 unit ray of every range-image pixel (C order), rotated into ``vehicle``; cached."""
+    key = (height, width, inclinations.tobytes(), extrinsic.tobytes())
+    dirs = _DIRECTIONS.get(key)
+    if dirs is None:
+        lidar = beam_directions_lidar(inclinations, column_azimuths(width, extrinsic)).reshape(-1, 3)
+        dirs = lidar @ extrinsic[:3, :3].T
+        dirs.setflags(write=False)
+        while len(_DIRECTIONS) >= _DIRECTIONS_KEPT:
+            _DIRECTIONS.pop(next(iter(_DIRECTIONS)))
+        _DIRECTIONS[key] = dirs
+    return dirs
+
+
 def range_image_to_points(
     range_m: np.ndarray, vehicle_from_lidar: np.ndarray, inclinations_rad: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -78,15 +97,11 @@ def range_image_to_points(
     ext = as_array("vehicle_from_lidar", vehicle_from_lidar, (4, 4))
     flat_range = rng.reshape(-1)
     flat = np.flatnonzero(flat_range > 0)  # NaN compares False: no return
-    rows, cols = np.divmod(flat, w)
-    az = column_azimuths(w, ext)
-    r = flat_range[flat]
-    r_cos_i = (r * np.cos(incl)[rows])[:, None]
-    pts_lidar = np.empty((flat.shape[0], 3))
-    pts_lidar[:, 0:1] = r_cos_i * np.cos(az)[cols, None]
-    pts_lidar[:, 1:2] = r_cos_i * np.sin(az)[cols, None]
-    pts_lidar[:, 2] = r * np.sin(incl)[rows]
-    return pts_lidar @ ext[:3, :3].T + ext[:3, 3], flat
+    # The unit rays of every pixel, already in vehicle, are the same for every frame of the sensor.
+    dirs = _vehicle_directions(h, w, incl, ext)[flat]
+    dirs *= flat_range[flat, None]
+    dirs += ext[:3, 3]
+    return dirs, flat
 
 
 def pose_image_to_transforms(pose_image: np.ndarray, flat_index: np.ndarray) -> np.ndarray:
@@ -137,6 +152,11 @@ def correct_sweep_from_pose_image(
 ) -> np.ndarray:
     """:func:`pose_image_to_transforms` followed by :func:`correct_sweep`, fused (no (N, 4, 4) intermediate).
 
+    A column of the TOP range image fires at one instant, so its pose pixels are normally all equal: then
+    ``vehicle_from_world @ world_from_vehicle_fired`` is composed once per column (W of them, not N) and
+    applied as one affine map per point. Otherwise each point goes through its own pose as in
+    :func:`correct_sweep`. Both agree to float64 rounding (~1e-12 m).
+
     Args:
         points_vehicle_fired: (N, 3) each point in the vehicle frame at the moment it was fired.
         pose_image: (H, W, 6) TOP ``lidar_pose``: roll, pitch, yaw (rad), x, y, z (m) of ``world_from_vehicle``.
@@ -147,12 +167,34 @@ def correct_sweep_from_pose_image(
         (N, 3) float64 in the frame's ``vehicle`` frame.
     """
     pts = as_array("points", points_vehicle_fired, (None, 3))
-    pose = as_array("lidar_pose", pose_image, (None, None, 6), finite=False).reshape(-1, 6)
+    dtype = pose_image.dtype if isinstance(pose_image, np.ndarray) and pose_image.dtype.kind == "f" else np.float64
+    image = as_array("lidar_pose", pose_image, (None, None, 6), dtype=dtype, finite=False)
     idx = np.asarray(flat_index, dtype=np.int64)
     if idx.shape != (pts.shape[0],):
         raise ShapeError(f"flat_index: expected shape ({pts.shape[0]},), got {idx.shape}")
     inv = as_array("vehicle_from_world", vehicle_from_world_frame, (4, 4))
-    p = pose[idx].astype(np.float64)  # (N, 6)
+    h, w = image.shape[:2]
+    if idx.size == 0:  # an empty return (TOP's second returns are often all empty)
+        return np.zeros((0, 3))
+    if h > 1 and np.array_equal(image, np.broadcast_to(image[:1], image.shape)):
+        column = image[0].astype(np.float64)  # (W, 6)
+        rot = rotation_from_rpy(column[:, 0], column[:, 1], column[:, 2])  # (W, 3, 3) world_from_vehicle_fired
+        # vehicle_from_vehicle_fired per column: inv R_c and inv t_c + t_inv (the world offset cancels here).
+        affine = np.empty((w, 3, 4))
+        affine[:, :, :3] = np.einsum("ij,cjk->cik", inv[:3, :3], rot)
+        affine[:, :, 3] = column[:, 3:6] @ inv[:3, :3].T + inv[:3, 3]
+        coef = np.ascontiguousarray(affine.reshape(w, 12).T)  # (12, W): one row per matrix entry
+        cols = idx % w
+        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        out = np.empty_like(pts)
+        for r in range(3):
+            acc = coef[4 * r][cols] * x
+            acc += coef[4 * r + 1][cols] * y
+            acc += coef[4 * r + 2][cols] * z
+            acc += coef[4 * r + 3][cols]
+            out[:, r] = acc
+        return out
+    p = image.reshape(-1, 6)[idx].astype(np.float64)  # (N, 6)
     x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
     # Rx(roll), then Ry(pitch), then Rz(yaw): R = Rz Ry Rx applied right to left.
     cr, sr = np.cos(p[:, 0]), np.sin(p[:, 0])

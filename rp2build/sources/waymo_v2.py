@@ -148,19 +148,32 @@ def _float_column(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
     return arr.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
 
 
-def _rigid_transforms(values16: np.ndarray, labels: Sequence[object] | None = None) -> np.ndarray:
+def _rigid_transforms(
+    values16: np.ndarray, labels: Sequence[object] | None = None, *, non_finite_as_nan: bool = False
+) -> np.ndarray:
     """(n, 16) row-major numbers as (n, 4, 4) float64 rigid transforms.
+
+    Args:
+        values16: (n, 16) numbers, row-major.
+        labels: how to name row i in an error (``labels[i]``), or None to name it by position.
+        non_finite_as_nan: when true, a row with any NaN or inf becomes a (4, 4) matrix full of NaN instead of
+            an error (poses: the frame is skipped downstream); finite rows are checked as usual.
 
     Raises:
         ShapeError: naming the first bad row by ``labels[i]`` (or its position) and showing the matrix.
     """
-    mats = values16.reshape(-1, 4, 4)
+    mats = values16.reshape(-1, 4, 4).astype(np.float64)  # a copy: rows may be overwritten below
+    finite = np.isfinite(mats).all(axis=(1, 2))
+    if non_finite_as_nan:
+        mats[~finite] = np.nan
     rot = mats[:, :3, :3]
     with np.errstate(invalid="ignore"):
         ortho = np.abs(np.einsum("nij,nkj->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
         bottom = np.abs(mats[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1)
-        bad = ~np.isfinite(mats).all(axis=(1, 2)) | ~(ortho <= _RIGID_TOL) | ~(bottom <= 1e-6)
+        bad = ~finite | ~(ortho <= _RIGID_TOL) | ~(bottom <= 1e-6)
         bad |= np.linalg.det(np.nan_to_num(rot)) < 0
+        if non_finite_as_nan:
+            bad &= finite
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         which = "" if labels is None and len(mats) == 1 else f" of {labels[i] if labels is not None else f'row {i}'}"
@@ -609,7 +622,14 @@ class WaymoV2Segment:
     # --- poses and time ---------------------------------------------------------------------------------
 
     def vehicle_poses(self) -> dict[int, np.ndarray]:
-        """``timestamp_us -> (4, 4) world_from_vehicle`` of every frame (``vehicle_pose``), sorted by time."""
+        """``timestamp_us -> (4, 4) float64 world_from_vehicle`` of every frame (``vehicle_pose``), sorted by time.
+
+        A pose is NaN-filled when the stored pose is not finite; callers skip such frames.
+
+        Raises:
+            InputError: a finite pose that is not rigid, a row of another length than 16, null rows,
+                duplicate timestamps, rows of another segment.
+        """
         return dict(self._cached("vehicle_pose", self._read_vehicle_poses))  # type: ignore[call-overload]
 
     def _read_vehicle_poses(self) -> dict[int, np.ndarray]:
@@ -621,6 +641,7 @@ class WaymoV2Segment:
             poses = _rigid_transforms(
                 list_column_to_numpy(table.column(ws.VP_WORLD_FROM_VEHICLE), 16),
                 [f"timestamp {t}" for t in ts.tolist()],
+                non_finite_as_nan=True,
             )
         if np.unique(ts).size != ts.size:
             raise f.error("duplicate timestamps")
@@ -645,15 +666,21 @@ class WaymoV2Segment:
         return ts[order], table.take(pa.array(order))
 
     def camera_poses(self, camera: int) -> dict[int, tuple[np.ndarray, float]]:
-        """``timestamp_us -> ((4, 4) world_from_vehicle at the camera's exposure, pose_timestamp_s)``.
+        """``timestamp_us -> ((4, 4) float64 world_from_vehicle at the camera's exposure, pose_timestamp_s)``.
 
         Reads only the key and pose columns of ``camera_image`` (no image bytes). Empty for a camera without rows.
+        A pose is NaN-filled when the stored pose is not finite; callers skip such frames.
+
+        Raises:
+            InputError: a finite pose that is not rigid, a row of another length than 16, null rows.
         """
         f = self._file(ws.CAMERA_IMAGE)
         ts, table = self._camera_rows(camera, [ws.CI_POSE, ws.CI_POSE_TIMESTAMP])
         with f.reading(ws.CI_POSE):
             poses = _rigid_transforms(
-                list_column_to_numpy(table.column(ws.CI_POSE), 16), [f"timestamp {t}" for t in ts.tolist()]
+                list_column_to_numpy(table.column(ws.CI_POSE), 16),
+                [f"timestamp {t}" for t in ts.tolist()],
+                non_finite_as_nan=True,
             )
         with f.reading(ws.CI_POSE_TIMESTAMP):
             pose_ts = _float_column(table.column(ws.CI_POSE_TIMESTAMP))
@@ -711,6 +738,26 @@ class WaymoV2Segment:
             return []
         return f.key_index().timestamps(TOP)
 
+    def lidar_timestamps(self, laser: int = TOP) -> list[int]:
+        """Sorted timestamps of the frames whose points :meth:`iter_frames` can read for this laser.
+
+        Those are the frames the ``lidar`` file has a row for, for this laser; for TOP, only those that also
+        have a ``lidar_pose`` row (its sweep correction needs it). Reads key columns only. A frame listed here
+        still gets ``lidar=None`` from :meth:`iter_frames` when its vehicle pose is not finite.
+
+        Args:
+            laser: LaserName id (TOP = 1).
+
+        Raises:
+            InputError: a missing or unreadable ``lidar`` (or, for TOP, ``lidar_pose``) file, duplicate rows.
+        """
+        laser = int(laser)
+        stamps = self._file(ws.LIDAR).key_index().timestamps(laser)
+        if laser == TOP:
+            posed = set(self._file(ws.LIDAR_POSE).key_index().timestamps(TOP))
+            stamps = [t for t in stamps if t in posed]
+        return stamps
+
     # --- frames -----------------------------------------------------------------------------------------
 
     def iter_frames(
@@ -723,6 +770,11 @@ class WaymoV2Segment:
     ) -> Iterator[Frame]:
         """Yield the segment's frames in timestamp order, streaming the big files (see the module docstring).
 
+        Non-finite poses: ``Frame.world_from_vehicle`` and ``CameraImage.world_from_vehicle`` are NaN-filled
+        when the stored pose is not finite; callers skip such frames. A frame whose vehicle pose is not finite
+        has ``lidar=None`` (its points cannot be brought into the frame's ``vehicle`` frame), and none of its
+        LiDAR rows is read or required.
+
         Args:
             cameras: CameraName ids whose images (and poses) each frame carries.
             lasers: LaserName ids whose points each frame carries (TOP with its per-pixel sweep correction).
@@ -732,9 +784,9 @@ class WaymoV2Segment:
 
         Raises:
             InputError (when called, before the first frame): a wanted timestamp not in ``vehicle_pose``, a
-            camera without calibration or without a ``camera_image`` row for a frame, a frame without a
-            ``lidar`` row for a wanted laser (or without a TOP ``lidar_pose`` row); and while iterating:
-            malformed range images or transforms.
+            camera without calibration or without a ``camera_image`` row for a frame, a frame with a finite
+            vehicle pose but without a ``lidar`` row for a wanted laser (or without a TOP ``lidar_pose`` row);
+            and while iterating: malformed range images, finite transforms that are not rigid.
         """
         cams = tuple(dict.fromkeys(int(c) for c in cameras))  # unique, in the order given
         lidars = tuple(dict.fromkeys(int(s) for s in lasers))
@@ -759,6 +811,8 @@ class WaymoV2Segment:
                 raise self._file(ws.VEHICLE_POSE).error(f"no frame with timestamp {unknown[0]}")
             want = asked
         plan = _Plan(want, poses, self.stats(), cameras, lasers if with_lidar else (), with_images)
+        # Frames whose vehicle pose is not finite get lidar=None: their LiDAR rows are neither needed nor read.
+        plan.lidar_frames = [t for t in want if np.isfinite(poses[t]).all()] if plan.lasers else []
 
         if cameras:
             for cam in cameras:
@@ -777,27 +831,29 @@ class WaymoV2Segment:
             plan.locations[ws.CAMERA_IMAGE] = index
 
         if plan.lasers:
+            lidar_want = plan.lidar_frames
             for laser in plan.lasers:
                 self.lidar_calibration(laser)
             f = self._file(ws.LIDAR)
             index = f.key_index().rows
-            for t in want:
+            for t in lidar_want:
                 for laser in plan.lasers:
                     if (t, laser) not in index:
                         raise f.error(f"frame {t} has no LiDAR row for laser {_name(LASER_NAMES, laser)}")
             columns = [ws.L_RETURN_VALUES[1], ws.L_RETURN_SHAPE[1], ws.L_RETURN_VALUES[2], ws.L_RETURN_SHAPE[2]]
-            plan.streams[ws.LIDAR] = _RowGroupStream(f, columns, [index[(t, s)][0] for t in want for s in plan.lasers])
+            schedule = [index[(t, s)][0] for t in lidar_want for s in plan.lasers]
+            plan.streams[ws.LIDAR] = _RowGroupStream(f, columns, schedule)
             plan.locations[ws.LIDAR] = index
             seg = self._file(ws.LIDAR_SEGMENTATION)
-            plan.labelled = set(self.labelled_timestamps()) & set(want)
+            plan.labelled = set(self.labelled_timestamps()) & set(lidar_want)
             if TOP in plan.lasers:
                 f = self._file(ws.LIDAR_POSE)
                 index = f.key_index().rows
-                for t in want:
+                for t in lidar_want:
                     if (t, TOP) not in index:
                         raise f.error(f"frame {t} has no lidar_pose row for laser TOP")
                 plan.streams[ws.LIDAR_POSE] = _RowGroupStream(
-                    f, [ws.LP_VALUES, ws.LP_SHAPE], [index[(t, TOP)][0] for t in want]
+                    f, [ws.LP_VALUES, ws.LP_SHAPE], [index[(t, TOP)][0] for t in lidar_want]
                 )
                 plan.locations[ws.LIDAR_POSE] = index
                 if plan.labelled:
@@ -808,15 +864,16 @@ class WaymoV2Segment:
                         ws.LS_RETURN_VALUES[2],
                         ws.LS_RETURN_SHAPE[2],
                     ]
-                    schedule = [index[(t, TOP)][0] for t in want if t in plan.labelled]
+                    schedule = [index[(t, TOP)][0] for t in lidar_want if t in plan.labelled]
                     plan.streams[ws.LIDAR_SEGMENTATION] = _RowGroupStream(seg, columns, schedule)
                     plan.locations[ws.LIDAR_SEGMENTATION] = index
         return plan
 
     def _frames(self, plan: _Plan) -> Iterator[Frame]:
+        lidar_frames = set(plan.lidar_frames)
         for t in plan.timestamps:
             images = {cam: self._camera_image(plan, t, cam) for cam in plan.cameras}
-            lidar = self._lidar_points(plan, t) if plan.lasers else None
+            lidar = self._lidar_points(plan, t) if t in lidar_frames else None
             yield Frame(
                 segment=self.name,
                 timestamp_us=t,
@@ -844,7 +901,7 @@ class WaymoV2Segment:
             def scalar(col: str) -> float:
                 return float(_float_column(one.column(col))[0])
 
-            pose = _rigid_transforms(list_column_to_numpy(one.column(ws.CI_POSE), 16))[0]
+            pose = _rigid_transforms(list_column_to_numpy(one.column(ws.CI_POSE), 16), non_finite_as_nan=True)[0]
             return CameraImage(
                 camera=cam,
                 jpeg=jpeg,
@@ -943,6 +1000,7 @@ class _Plan:
         self.cameras: tuple[int, ...] = cameras
         self.lasers: tuple[int, ...] = lasers
         self.with_images: bool = with_images
+        self.lidar_frames: list[int] = []  # wanted frames whose LiDAR is read (those with a finite vehicle pose)
         self.labelled: set[int] = set()
         self.streams: dict[str, _RowGroupStream] = {}
         self.locations: dict[str, dict[tuple[int, int], tuple[int, int]]] = {}

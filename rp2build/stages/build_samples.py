@@ -3,8 +3,10 @@
 For each extracted segment (one unit of work, marker ``OUT/build_samples/<split>/<segment>/_DONE.json``) and
 each planned pair ``(camera, target t, source s)`` of its ``segment.json``, in order of ``(t, camera)``:
 
-1. decode both JPEGs; undistort and crop in one ``cv2.remap`` (maps built once per camera), then resize with the
-   configured filter; the stored ``K`` is ``raw.undistorted().cropped(...).resized(...)``;
+1. decode both JPEGs; undistort, crop and resize in one ``cv2.remap`` with the configured filter (maps built once
+   per camera; the area filter alone needs a ``cv2.resize`` after the remap); the stored ``K`` is
+   ``raw.undistorted().cropped(...).resized(...)``. A frame that is the source of one pair and the target of the
+   next (``s = t - 1``) is decoded, resampled and encoded once for both;
 2. ``target_from_source`` from the camera-time poses, as a relative transform (the world offset of a real
    segment, ~15 km, cancels before any rounding);
 3. the road plane of the target frame (fitted, or the ``prior``: the ground ``z = 0`` of the target frame's
@@ -21,6 +23,7 @@ buffers one row group of encoded rows. Same input and config give byte-identical
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import shutil
@@ -221,9 +224,10 @@ class _CameraSetup:
     camera: int
     raw: Intrinsics
     stored: Intrinsics
-    map_x: np.ndarray
+    map_x: np.ndarray  # (H, W) float32 raw pixels of the remap's output (the stored image, or the crop)
     map_y: np.ndarray
-    resize: bool
+    remap_interpolation: int  # cv2 flag of the remap
+    resize: bool  # a cv2.resize (area filter) follows the remap
     valid: np.ndarray  # (H, W) uint8 255 where the stored image has data from the raw image (eroded)
     optical_from_vehicle_cam: np.ndarray  # (4, 4) inv(vehicle_from_cam @ CAM_FROM_OPTICAL)
     vehicle_from_optical: np.ndarray  # (4, 4) vehicle_from_cam @ CAM_FROM_OPTICAL
@@ -241,25 +245,32 @@ def _camera_setup(camera: int, cal: dict[str, Any], config: BuildSamplesConfig) 
     raw, vehicle_from_cam = _calibration(cal)
     x0, y0, cw, ch = (int(v) for v in config.crop)
     cropped = raw.undistorted().cropped(x0, y0, cw, ch)
-    map_x, map_y = undistort_crop_resize_maps(raw, cropped)
-    resize = (cw, ch) != tuple(config.resize)
-    stored = cropped.resized(*config.resize) if resize else cropped
+    scaled = (cw, ch) != tuple(config.resize)
+    stored = cropped.resized(*config.resize) if scaled else cropped
+    # One resampling pass: undistort, crop and resize composed into one map (built once per camera), sampled
+    # with the configured filter; only the area filter (a box average over the source pixels, which no remap
+    # does) needs the crop first and a resize after it. Without a resize the undistortion is linear.
+    two_pass = scaled and config.interpolation == "area"
+    map_x, map_y = undistort_crop_resize_maps(raw, cropped if two_pass else stored)
+    flag = _INTERPOLATION[config.interpolation] if scaled and not two_pass else cv2.INTER_LINEAR
     ones = np.full((raw.height_px, raw.width_px), 255, np.uint8)
     valid = cv2.remap(ones, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    if resize:
+    if two_pass:
         valid = cv2.resize(valid, tuple(config.resize), interpolation=cv2.INTER_LINEAR)
     valid = np.where(valid == 255, 255, 0).astype(np.uint8)
     # The resampling filters reach a few pixels: keep only pixels whose neighbourhood is all image.
     valid = cv2.erode(valid, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
     vehicle_from_optical = vehicle_from_cam @ CAM_FROM_OPTICAL
     return _CameraSetup(
-        camera=camera, raw=raw, stored=stored, map_x=map_x, map_y=map_y, resize=resize, valid=valid,
+        camera=camera, raw=raw, stored=stored, map_x=map_x, map_y=map_y, remap_interpolation=flag, resize=two_pass,
+        valid=valid,
         optical_from_vehicle_cam=invert_rigid(vehicle_from_optical), vehicle_from_optical=vehicle_from_optical,
     )  # fmt: skip
 
 
 def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, where: str) -> np.ndarray:
-    """Decode, undistort + crop (one remap), resize: the stored (H, W, 3) uint8 BGR image."""
+    """Decode, then undistort + crop + resize in one remap (area filter: remap, then resize): the stored
+    (H, W, 3) uint8 BGR image."""
     img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{where}: cannot decode the JPEG ({len(jpeg)} bytes)")
@@ -267,7 +278,8 @@ def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, w
         raise InputError(
             f"{where}: image is {img.shape[1]}x{img.shape[0]}, calibration says {cam.raw.width_px}x{cam.raw.height_px}"
         )
-    out = cv2.remap(img, cam.map_x, cam.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.remap(img, cam.map_x, cam.map_y, cam.remap_interpolation, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=0)  # fmt: skip
     if cam.resize:
         size = (cam.stored.width_px, cam.stored.height_px)
         out = cv2.resize(out, size, interpolation=_INTERPOLATION[config.interpolation])
@@ -365,10 +377,14 @@ def visible_points(
     pix = row * width + col
     nearest = np.full((height, width), np.inf, np.float32)
     depth32 = depth_m.astype(np.float32)
-    keys = np.column_stack([half_u_px, up_px, down_px]).astype(np.int64)
-    groups, inverse = np.unique(keys, axis=0, return_inverse=True)
+    hu_all, up_all, down_all = (np.asarray(a, np.int64) for a in (half_u_px, up_px, down_px))
+    # One int64 code per footprint (row-major over the three extents): sorts like the rows, far cheaper.
+    base = int(max(hu_all.max(initial=0), up_all.max(initial=0), down_all.max(initial=0))) + 1
+    codes, inverse = np.unique((hu_all * base + up_all) * base + down_all, return_inverse=True)
     inverse = inverse.reshape(-1)
-    for g, (hu, up, down) in enumerate(groups.tolist()):
+    for g, code in enumerate(codes.tolist()):
+        hu, rest = divmod(code, base * base)
+        up, down = divmod(rest, base)
         sel = inverse == g
         zbuf = np.full(height * width, np.inf, np.float32)
         order = np.argsort(-depth32[sel], kind="stable")  # far first: the nearest write wins
@@ -479,6 +495,36 @@ def ground_truth(
 
 def _grey(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
+
+
+class _FrameImage:
+    """One stored image of a frame and what every pair using it needs of it, each computed once, on demand.
+
+    Attributes:
+        image: (H, W, 3) uint8 BGR, undistorted, cropped, resized.
+        grey: (H, W) float32 0..1 (the QA road errors).
+        encoded: the bytes stored in a sample (``image_format``).
+    """
+
+    def __init__(self, image: np.ndarray, config: BuildSamplesConfig):
+        self.image = image
+        self._config = config
+        self._grey: np.ndarray | None = None
+        self._encoded: bytes | None = None
+
+    @property
+    def grey(self) -> np.ndarray:
+        if self._grey is None:
+            self._grey = _grey(self.image)
+        return self._grey
+
+    @property
+    def encoded(self) -> bytes:
+        if self._encoded is None:
+            c = self._config
+            self._encoded = encode_image(self.image, c.image_format, png_compression=c.png_compression,
+                                         jpeg_quality=c.jpeg_quality)  # fmt: skip
+        return self._encoded
 
 
 def _row_values(a: np.ndarray) -> list[float]:
@@ -606,7 +652,9 @@ class _SegmentBuilder:
             shutil.rmtree(npz_root)
         skipped: Counter = Counter()
         stats = Counter()
-        processed: dict[tuple[int, int], np.ndarray] = {}  # the current pair's images (reused by the next pair)
+        # The current pair's frames, processed (decoded, remapped, grey, encoded): with s = t - 1 each frame is
+        # the target of one pair and the source of the next, so all of it is done once per frame, not per pair.
+        processed: dict[tuple[int, int], _FrameImage] = {}
         with ShardWriter(shard, config.row_group_mb) as writer:
             for t, cam, s in tqdm(self.pairs, desc=task.segment[:24], unit="pair", leave=False, disable=None):
                 needed = {(t, cam), (s, cam)}
@@ -649,13 +697,14 @@ class _SegmentBuilder:
         )
         return info
 
-    def _image(self, key: tuple[int, int], images: _SortedRows, processed: dict, cam: _CameraSetup) -> np.ndarray:
+    def _image(self, key: tuple[int, int], images: _SortedRows, processed: dict, cam: _CameraSetup) -> _FrameImage:
         if key not in processed:
             row = images.get(key)
             if row is None:
                 raise InputError(f"images.parquet has no image of frame {key[0]} camera {key[1]}",
                                  segment=self.task.segment, path=str(images.path))
-            processed[key] = _process_image(row["jpeg"], cam, self.config, f"frame {key[0]} camera {key[1]}")
+            image = _process_image(row["jpeg"], cam, self.config, f"frame {key[0]} camera {key[1]}")
+            processed[key] = _FrameImage(image, self.config)
         return processed[key]
 
     def build_pair(
@@ -706,8 +755,9 @@ class _SegmentBuilder:
             road |= np.isin(gt.label, ROAD_CLASSES)
 
         # Images.
-        img_t = self._image((t, cam_id), images, processed, cam)
-        img_s = self._image((s, cam_id), images, processed, cam)
+        frame_t = self._image((t, cam_id), images, processed, cam)
+        frame_s = self._image((s, cam_id), images, processed, cam)
+        img_t, img_s = frame_t.image, frame_s.image
         warped = cv2.warpPerspective(img_s, H, (W, Himg), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                      borderValue=0)
         warped_valid = cv2.warpPerspective(cam.valid, H, (W, Himg), flags=cv2.INTER_LINEAR,
@@ -715,7 +765,7 @@ class _SegmentBuilder:
         ok = road & (warped_valid[gt.row, gt.col] == 255) & (cam.valid[gt.row, gt.col] == 255)
         if not np.any(ok):
             raise _Skip("no_road_points")
-        g_t, g_s, g_w = _grey(img_t), _grey(img_s), _grey(warped)
+        g_t, g_s, g_w = frame_t.grey, frame_s.grey, _grey(warped)
         r, c = gt.row[ok], gt.col[ok]
         err_unwarped = float(np.mean(np.abs(g_t[r, c] - g_s[r, c])))
         err_warped = float(np.mean(np.abs(g_t[r, c] - g_w[r, c])))
@@ -741,8 +791,8 @@ class _SegmentBuilder:
             "width": W,
             "height": Himg,
             "image_format": fmt,
-            "image_target": encode_image(img_t, fmt, **enc),
-            "image_source": encode_image(img_s, fmt, **enc),
+            "image_target": frame_t.encoded,
+            "image_source": frame_s.encoded,
             "image_source_warped": encode_image(warped, fmt, **enc),
             "intrinsics": _row_values(K),
             "target_from_source": _row_values(target_from_source),
@@ -832,7 +882,7 @@ def run(config: BuildSamplesConfig) -> int:
         raise StageError(f"{Path(config.out) / 'extract'}: no extracted segment found")
     out = stage_dir(config.out)
     write_json(out / "_CONFIG.json", config_as_dict(config))
-    results = run_segments(STAGE, out, tasks, lambda task: _build_segment(config, task))
+    results = run_segments(STAGE, out, tasks, functools.partial(_build_segment, config), config.execution)
     failed = [r for r in results if not r.ok]
     rows = sum(int(r.info.get("rows", 0)) for r in results if r.ok)
     tqdm.write(f"rp2build build-samples: {rows} samples from {len(results) - len(failed)} segment(s)")

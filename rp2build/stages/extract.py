@@ -18,9 +18,12 @@ hundred metres of the car); every pose is float64 ``world_from_vehicle``.
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import heapq
 import statistics
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -213,11 +216,19 @@ def keep_mask(
     keep = np.zeros(pts.shape[0], dtype=bool)
     if lidar.labels is not None and len(ground_classes):
         keep |= np.isin(lidar.labels, np.asarray(ground_classes, dtype=lidar.labels.dtype))
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
     for _camera, (view, camera_pose, vehicle_from_cam) in sorted(views.items()):
         world_from_optical = camera_pose @ vehicle_from_cam @ CAM_FROM_OPTICAL
-        optical_from_vehicle = invert_rigid(world_from_optical) @ world_from_vehicle
-        todo = np.flatnonzero(~keep)
-        optical = pts[todo] @ optical_from_vehicle[:3, :3].T + optical_from_vehicle[:3, 3]
+        m = invert_rigid(world_from_optical) @ world_from_vehicle  # optical_from_vehicle
+        # Depth first, for every point (elementwise: cheaper than a matrix product on (N, 3), and exact
+        # whatever the thread count); the full transform only for the points in front of the camera.
+        depth = x * m[2, 0] + y * m[2, 1] + z * m[2, 2] + m[2, 3]
+        todo = np.flatnonzero(~keep & (depth > 0.0))
+        px, py, pz = x[todo], y[todo], z[todo]
+        optical = np.empty((todo.size, 3))
+        for r in range(2):
+            optical[:, r] = px * m[r, 0] + py * m[r, 1] + pz * m[r, 2] + m[r, 3]
+        optical[:, 2] = depth[todo]
         keep[todo[view.sees(optical)]] = True
     return keep
 
@@ -380,6 +391,111 @@ def _lidar_table(kept: Mapping[int, _KeptLidar]) -> pa.Table:
     )
 
 
+class _RowGroupWriter:
+    """Rows written to a Parquet file ``rows_per_group`` at a time (memory: one row group), atomically.
+
+    Use as a context manager; the file gets its final name when the block ends without error.
+    """
+
+    def __init__(self, path: Path, schema: pa.Schema, rows_per_group: int, **kwargs: Any):
+        self.path, self.schema, self.rows_per_group, self.kwargs = path, schema, rows_per_group, kwargs
+        self.rows = 0
+        self._pending: list[pa.Table] = []
+        self._pending_rows = 0
+        self._writer: pq.ParquetWriter | None = None
+
+    def __enter__(self) -> _RowGroupWriter:
+        self._atomic = atomic_path(self.path)
+        self._writer = pq.ParquetWriter(self._atomic.__enter__(), self.schema, write_statistics=True, **self.kwargs)
+        return self
+
+    def add(self, table: pa.Table) -> None:
+        self._pending.append(table)
+        self._pending_rows += table.num_rows
+        if self._pending_rows >= self.rows_per_group:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._pending:
+            table = pa.concat_tables(self._pending)
+            self._writer.write_table(table, row_group_size=self.rows_per_group)
+            self.rows += table.num_rows
+            self._pending, self._pending_rows = [], 0
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        try:
+            if exc_type is None:
+                self._flush()
+            self._writer.close()
+        except BaseException as err:
+            self._atomic.__exit__(type(err), err, err.__traceback__)
+            raise
+        self._atomic.__exit__(exc_type, exc, tb)
+
+
+class _LidarSpill:
+    """The kept LiDAR of every frame read so far, on disk instead of in memory (one row group a frame, not
+    compressed), until the plan is final; then copied, sorted and compressed, to ``lidar.parquet``.
+
+    Frames come in the order they are read (a redone plan reads more, out of order), and only the planned
+    frames are copied: memory stays at one frame, whatever the segment length.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.points: dict[int, int] = {}  # timestamp_us -> kept points
+        self._group: dict[int, int] = {}
+        self._writer = pq.ParquetWriter(str(path), LIDAR_SCHEMA, compression="none", use_dictionary=False,
+                                        write_statistics=False)  # fmt: skip
+
+    def add(self, t: int, kept: _KeptLidar) -> None:
+        self._writer.write_table(_lidar_table({t: kept}))
+        self._group[t] = len(self._group)
+        self.points[t] = int(kept.points.shape[0])
+
+    def write(self, path: Path, stamps: Sequence[int]) -> int:
+        """Copy the frames ``stamps`` (sorted) to ``path``, compressed as :data:`LIDAR_SCHEMA` asks; its size."""
+        self._writer.close()
+        spill = pq.ParquetFile(str(self.path), pre_buffer=False)
+        try:
+            with _RowGroupWriter(
+                path, LIDAR_SCHEMA, LIDAR_FRAMES_PER_ROW_GROUP, compression="zstd", compression_level=_ZSTD_LEVEL,
+                use_dictionary=False, use_byte_stream_split=["points_vehicle.list.element"],
+            ) as writer:  # fmt: skip
+                for t in sorted(stamps):
+                    writer.add(spill.read_row_group(self._group[t]))
+        finally:
+            spill.close()
+            self.path.unlink(missing_ok=True)
+        return path.stat().st_size
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._writer.close()
+        self.path.unlink(missing_ok=True)
+
+
+def _jpegs(frames: Iterable[Any], cam: int) -> Iterator[tuple[int, int, bytes]]:
+    for frame in frames:
+        yield frame.timestamp_us, cam, bytes(frame.cameras[cam].jpeg)
+
+
+def _image_rows(segment: Any, pairs: Sequence[Any], cameras: Sequence[int], name: str) -> Iterator[tuple]:
+    """``(timestamp_us, camera, jpeg)`` of every image a planned pair uses, sorted, streamed (one reader per
+    camera, merged)."""
+    streams = []
+    for cam in cameras:
+        frames_cam = sorted({p.target_us for p in pairs if p.camera == cam} | {p.source_us for p in pairs
+                                                                              if p.camera == cam})  # fmt: skip
+        if frames_cam:
+            frames = segment.iter_frames(cameras=(cam,), lasers=(), timestamps=frames_cam, with_images=True,
+                                         with_lidar=False)  # fmt: skip
+            streams.append(_jpegs(frames, cam))
+    total = len({(p.target_us, p.camera) for p in pairs} | {(p.source_us, p.camera) for p in pairs})
+    yield from tqdm(heapq.merge(*streams, key=lambda row: row[:2]), total=total, desc=f"{name[:24]} images",
+                    unit="frame", leave=False, disable=None)  # fmt: skip
+
+
 # ----------------------------------------------------------------------------------------------------------
 # One segment
 # ----------------------------------------------------------------------------------------------------------
@@ -394,6 +510,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
     cameras = tuple(sorted(set(sampling.cameras)))
     lasers = tuple(sorted(set(config.lasers)))
     segment = dataset.open_segment(task.split, task.segment)
+    spill = _LidarSpill(unit / ".lidar.spill.parquet")
     try:
         calibrations = segment.camera_calibrations()
         for cam in cameras:
@@ -418,7 +535,6 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
 
         # Plan; a target whose LiDAR turns out empty is excluded and the plan redone (rare: empty range images).
         unusable = {t: NO_LIDAR for t in stamps if t not in with_lidar}
-        kept: dict[int, _KeptLidar] = {}
         bar = tqdm(desc=f"{task.segment[:24]} lidar", unit="frame", leave=False, disable=None)
         while True:
             plan = merge_plans(
@@ -436,7 +552,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                     if p is not None:
                         priors[t] = p
             needed = sorted(set(targets) | set(priors.values()))
-            todo = [t for t in needed if t not in kept]
+            todo = [t for t in needed if t not in spill.points]
             target_cams: dict[int, set[int]] = {}
             for p in plan.pairs:
                 target_cams.setdefault(p.target_us, set()).add(p.camera)
@@ -454,69 +570,49 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                         if pose is not None:
                             frame_views[cam] = (views[cam], pose, vehicle_from_cam[cam])
                     if lidar is None or n_points == 0:
-                        kept[t] = _KeptLidar(t in labelled_set, np.zeros((0, 3), np.float32),
-                                             np.zeros(0, np.int8), np.zeros(0, np.int8))  # fmt: skip
+                        spill.add(t, _KeptLidar(t in labelled_set, np.zeros((0, 3), np.float32),
+                                                np.zeros(0, np.int8), np.zeros(0, np.int8)))  # fmt: skip
                     else:
                         mask = keep_mask(lidar, frame.world_from_vehicle, frame_views, config.ground_classes)
                         labels = lidar.labels[mask] if lidar.labels is not None else np.zeros(int(mask.sum()))
-                        kept[t] = _KeptLidar(
+                        spill.add(t, _KeptLidar(
                             labelled=lidar.labels is not None,
                             points=lidar.points_vehicle[mask].astype(np.float32),
                             label=labels.astype(np.int8),
                             laser=lidar.laser[mask].astype(np.int8),
-                        )
+                        ))  # fmt: skip
+                    del frame, lidar
                     bar.update(1)
-            empty = [t for t in targets if kept[t].points.shape[0] == 0]
+            empty = [t for t in targets if spill.points[t] == 0]
             if not empty:
                 break
             unusable.update({t: NO_LIDAR for t in empty})
         bar.close()
         # A frame read for a plan that was then redone may no longer be needed.
-        kept = {t: kept[t] for t in needed}
+        kept = {t: spill.points[t] for t in needed}  # timestamp_us -> kept points
         # Kept points of a target follow that target's cameras; a prior frame that is also read as a target
         # was filtered for the target's cameras (a superset of what its plane needs).
+        sizes = {"lidar.parquet": spill.write(unit / "lidar.parquet", sorted(kept))}  # floats: byte stream split
 
-        images: dict[tuple[int, int], bytes] = {}
-        for cam in cameras:
-            frames_cam = sorted({p.target_us for p in plan.pairs if p.camera == cam}
-                                | {p.source_us for p in plan.pairs if p.camera == cam})  # fmt: skip
-            if not frames_cam:
-                continue
-            for frame in tqdm(
-                segment.iter_frames(cameras=(cam,), lasers=(), timestamps=frames_cam, with_images=True,
-                                    with_lidar=False),  # fmt: skip
-                total=len(frames_cam), desc=f"{task.segment[:24]} images", unit="frame", leave=False, disable=None,
-            ):
-                images[(frame.timestamp_us, cam)] = bytes(frame.cameras[cam].jpeg)
+        # The JPEGs, streamed from the input into images.parquet (memory: one row group of them).
+        with _RowGroupWriter(unit / "images.parquet", IMAGES_SCHEMA, IMAGES_PER_ROW_GROUP, compression="none",
+                             use_dictionary=False) as image_writer:  # fmt: skip
+            for t, cam, jpeg in _image_rows(segment, plan.pairs, cameras, task.segment):
+                image_writer.add(_images_table({(t, cam): jpeg}))
+        sizes["images.parquet"] = (unit / "images.parquet").stat().st_size
         inputs = _input_paths(segment)
     finally:
+        spill.close()
         segment.close()
 
-    sizes = {
-        "poses.parquet": _write_parquet(
-            unit / "poses.parquet",
-            _poses_table(stamps, cameras, vehicle_poses, camera_poses, velocities),
-            row_group_size=1 << 20,
-            compression="zstd",
-            compression_level=_ZSTD_LEVEL,
-        ),
-        "images.parquet": _write_parquet(
-            unit / "images.parquet",
-            _images_table(images),
-            row_group_size=IMAGES_PER_ROW_GROUP,
-            compression="none",
-            use_dictionary=False,
-        ),
-        "lidar.parquet": _write_parquet(
-            unit / "lidar.parquet",
-            _lidar_table(kept),
-            row_group_size=LIDAR_FRAMES_PER_ROW_GROUP,
-            compression="zstd",
-            compression_level=_ZSTD_LEVEL,
-            use_dictionary=False,
-            use_byte_stream_split=["points_vehicle.list.element"],  # floats: ~20 % smaller under zstd
-        ),
-    }
+    sizes["poses.parquet"] = _write_parquet(
+        unit / "poses.parquet",
+        _poses_table(stamps, cameras, vehicle_poses, camera_poses, velocities),
+        row_group_size=1 << 20,
+        compression="zstd",
+        compression_level=_ZSTD_LEVEL,
+    )
+    sizes = dict(sorted(sizes.items()))
     info_json = {
         "segment": task.segment,
         "split": task.split,
@@ -540,9 +636,9 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "bytes_total": total,
         "frames": len(stamps),
         "pairs": len(plan.pairs),
-        "images": len(images),
+        "images": image_writer.rows,
         "lidar_frames": len(kept),
-        "lidar_points": int(sum(k.points.shape[0] for k in kept.values())),
+        "lidar_points": int(sum(kept.values())),
         "skipped": dict(sorted(plan.skipped.items())),
     }
     tqdm.write(
@@ -581,15 +677,15 @@ def run(config: ExtractConfig) -> int:
 
     Resumable: a segment with a completion marker is skipped, one without is redone from scratch.
     """
-    from rp2build.sources.waymo_v2 import WaymoV2Dataset
+    from rp2build.sources import open_dataset
 
-    dataset = WaymoV2Dataset(config.input)
+    dataset = open_dataset(config.input, config.mcap)
     tasks = tasks_of(dataset, config)
     if not tasks:
         raise StageError(f"{config.input}: no segment found in splits {', '.join(config.splits)}")
     out = stage_dir(config.out)
     write_json(out / "_CONFIG.json", config_as_dict(config))
-    results = run_segments(STAGE, out, tasks, lambda task: _extract_segment(dataset, config, task))
+    results = run_segments(STAGE, out, tasks, functools.partial(_extract_segment, dataset, config), config.execution)
     failed = [r for r in results if not r.ok]
     if failed:
         tqdm.write(f"rp2build extract: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})")

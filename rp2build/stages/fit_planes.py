@@ -9,7 +9,7 @@ Per frame of ``OUT/extract/<split>/<segment>/lidar.parquet`` (``.dev/STAGES.md``
      (fitted first, stored in ``world``, hence carried along by odometry: ``"prior_labelled"``), or, when there
      is none (or its fit failed), the ground under the car, ``z = 0`` in ``vehicle`` (``"prior_ground"``);
      then ``prior_refits`` times: the candidates again within the band of the new plane, and a new fit;
-2. at most ``max_points`` of them (seeded subsample), RANSAC (open3d ``segment_plane``, seeded);
+2. at most ``max_points`` of them (seeded subsample), RANSAC (seeded, numpy; as open3d's ``segment_plane``);
 3. least squares on the RANSAC inliers, then once more on every candidate within ``ransac_distance_m`` of that
    plane (:func:`rp2build.geometry.plane.fit_plane_least_squares`);
 4. sanity checks: at least ``min_inliers``; the normal within ``max_tilt_deg`` of the vehicle's up axis; the
@@ -23,9 +23,11 @@ coordinates (kilometres from the origin); only the result is expressed in ``worl
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import itertools
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -161,25 +163,68 @@ def _subsample(n: int, max_points: int, seed: int, timestamp_us: int) -> np.ndar
     return np.sort(rng.choice(n, size=max_points, replace=False))
 
 
-def _ransac_inliers(points: np.ndarray, distance_m: float, iterations: int, seed: int) -> np.ndarray:
-    """Indices of RANSAC inliers (open3d ``segment_plane``, 3 points a hypothesis, seeded).
+#: RANSAC stops once the best plane so far would have been drawn with this probability (open3d's default).
+RANSAC_CONFIDENCE = 0.99999999
+#: Hypotheses scored at a time (a (points x batch) distance array: 40k points x 32 = 5 MB of float32).
+_RANSAC_BATCH = 32
 
-    ``points`` are (N, 3) float64 metres near the origin (``vehicle``).
+
+def _ransac_inliers(points: np.ndarray, distance_m: float, iterations: int, seed: int,
+                    timestamp_us: int = 0) -> np.ndarray:  # fmt: skip
+    """Indices of the inliers of the best RANSAC plane (3 points a hypothesis, most inliers wins; seeded numpy).
+
+    Like open3d's ``segment_plane``: at most ``iterations`` hypotheses, fewer once the best so far has been
+    drawn with probability :data:`RANSAC_CONFIDENCE` (``log(1 - p) / log(1 - w³)`` hypotheses for an inlier
+    ratio ``w``: a few dozen on a road). Only elementwise arithmetic (no BLAS), in one thread: the same
+    inliers in every process, whatever the thread count. No open3d import (4 s a worker process).
+
+    Args:
+        points: (N, 3) float64 metres near the origin (``vehicle``); at most ``max_points`` of them.
+        distance_m: inlier distance.
+        iterations: most hypotheses.
+        seed, timestamp_us: seed the draws (one stream per frame).
+
+    Returns:
+        (M,) int64 sorted indices into ``points``; empty when no hypothesis is a plane.
     """
-    import open3d as o3d
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
-    # Seeded AND on one thread: open3d's RANSAC runs hypotheses on TBB threads, whose share of the random
-    # draws depends on scheduling, so a seeded multi-threaded run differs from process to process.
-    threads = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
-    try:
-        o3d.utility.random.seed(int(seed))
-        _model, inliers = cloud.segment_plane(distance_threshold=float(distance_m), ransac_n=3,
-                                              num_iterations=int(iterations))  # fmt: skip
-    finally:
-        o3d.utility.set_max_threads(threads)
-    return np.asarray(inliers, dtype=np.int64)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    n = pts.shape[0]
+    if n < 3:
+        return np.zeros(0, np.int64)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(timestamp_us) & 0xFFFFFFFF,
+                                                        int(timestamp_us) >> 32, 0x52414E]))  # fmt: skip
+    # Scoring in float32 relative to the centroid (metres: ~1e-6 m resolution), the final inliers in float64.
+    centre = pts.mean(axis=0)
+    rel = (pts - centre).astype(np.float32)
+    x, y, z = rel[:, 0:1], rel[:, 1:2], rel[:, 2:3]
+    best_count, best = 0, None
+    done, needed = 0, int(iterations)
+    while done < min(int(iterations), needed):
+        batch = min(_RANSAC_BATCH, int(iterations) - done)
+        done += batch
+        tri = rng.integers(0, n, size=(batch, 3))
+        p0 = pts[tri[:, 0]]
+        normal = np.cross(pts[tri[:, 1]] - p0, pts[tri[:, 2]] - p0)
+        norm = np.sqrt((normal * normal).sum(axis=1))
+        ok = norm > 1e-9  # repeated or collinear points: no plane
+        if not np.any(ok):
+            continue
+        normal = normal[ok] / norm[ok, None]
+        offset = -((p0[ok] - centre) * normal).sum(axis=1)
+        nf, of = normal.astype(np.float32), offset.astype(np.float32)
+        dist = np.abs(x * nf[:, 0] + y * nf[:, 1] + z * nf[:, 2] + of)
+        counts = np.count_nonzero(dist <= np.float32(distance_m), axis=0)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best_count, best = int(counts[k]), (normal[k], float(offset[k]))
+            w = best_count / n
+            needed = 0 if w >= 1.0 else int(np.ceil(np.log(1.0 - RANSAC_CONFIDENCE) / np.log(1.0 - w**3)))
+    if best is None:
+        return np.zeros(0, np.int64)
+    normal, offset = best
+    rel64 = pts - centre
+    dist = np.abs(rel64[:, 0] * normal[0] + rel64[:, 1] * normal[1] + rel64[:, 2] * normal[2] + offset)
+    return np.flatnonzero(dist <= distance_m)
 
 
 def fit_plane(
@@ -209,7 +254,7 @@ def fit_plane(
         return Fit(None, TOO_FEW_POINTS, 0, float("nan"), n)
     sub = _subsample(n, cfg.max_points, cfg.seed, timestamp_us)
     sample = pts if sub is None else pts[sub]
-    idx = _ransac_inliers(sample, dist_m, cfg.ransac_iterations, cfg.seed)
+    idx = _ransac_inliers(sample, dist_m, cfg.ransac_iterations, cfg.seed, timestamp_us)
     if idx.size < max(3, cfg.min_inliers):
         return Fit(None, TOO_FEW_INLIERS, int(idx.size), float("nan"), n)
     try:
@@ -290,27 +335,49 @@ class _Frame:
     label: np.ndarray  # (N,) int8
 
 
-def _read_lidar(path: Path, segment: str) -> list[_Frame]:
+def _lidar_error(exc: Exception, segment: str, path: Path) -> InputError:
+    return InputError(f"cannot read the extracted LiDAR ({exc})", segment=segment, path=str(path))
+
+
+def _lidar_index(path: Path, segment: str) -> list[tuple[int, bool]]:
+    """``(timestamp_us, labelled)`` of every frame of ``lidar.parquet`` (key columns only), checked sorted."""
     try:
-        pf = pq.ParquetFile(path)
-        frames = []
-        for g in range(pf.metadata.num_row_groups):
-            table = pf.read_row_group(g, columns=["timestamp_us", "labelled", "points_vehicle", "label"])
-            stamps = table.column("timestamp_us").to_pylist()
-            labelled = table.column("labelled").to_pylist()
-            points = table.column("points_vehicle").combine_chunks()
-            labels = table.column("label").combine_chunks()
-            for i, t in enumerate(stamps):
-                p = points[i].values.to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, 3)
-                lab = labels[i].values.to_numpy(zero_copy_only=False).astype(np.int8)
-                if lab.shape[0] != p.shape[0]:
-                    raise InputError(f"frame {t}: {p.shape[0]} points but {lab.shape[0]} labels", segment=segment,
-                                     path=str(path))  # fmt: skip
-                frames.append(_Frame(int(t), bool(labelled[i]), p, lab))
-        pf.close()
+        table = pq.read_table(path, columns=["timestamp_us", "labelled"])
     except (pa.ArrowException, OSError, ValueError) as exc:
-        raise InputError(f"cannot read the extracted LiDAR ({exc})", segment=segment, path=str(path)) from exc
-    return sorted(frames, key=lambda f: f.timestamp_us)
+        raise _lidar_error(exc, segment, path) from exc
+    index = list(zip(table.column("timestamp_us").to_pylist(), table.column("labelled").to_pylist(), strict=True))
+    stamps = [t for t, _ in index]
+    if any(b <= a for a, b in zip(stamps, stamps[1:], strict=False)):
+        raise InputError("lidar.parquet is not sorted by timestamp_us", segment=segment, path=str(path))
+    return [(int(t), bool(lab)) for t, lab in index]
+
+
+def _iter_lidar(path: Path, segment: str, labelled: bool) -> Iterator[_Frame]:
+    """The labelled (or the unlabelled) frames of ``lidar.parquet`` in timestamp order, one row group in memory."""
+    try:
+        pf = pq.ParquetFile(path, pre_buffer=False)
+        try:
+            for g in range(pf.metadata.num_row_groups):
+                flags = pf.read_row_group(g, columns=["labelled"]).column("labelled").to_pylist()
+                if not any(bool(f) == labelled for f in flags):
+                    continue
+                table = pf.read_row_group(g, columns=["timestamp_us", "labelled", "points_vehicle", "label"])
+                stamps = table.column("timestamp_us").to_pylist()
+                points = table.column("points_vehicle").combine_chunks()
+                labels = table.column("label").combine_chunks()
+                for i, t in enumerate(stamps):
+                    if bool(flags[i]) != labelled:
+                        continue
+                    p = points[i].values.to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, 3)
+                    lab = labels[i].values.to_numpy(zero_copy_only=False).astype(np.int8)
+                    if lab.shape[0] != p.shape[0]:
+                        raise InputError(f"frame {t}: {p.shape[0]} points but {lab.shape[0]} labels",
+                                         segment=segment, path=str(path))  # fmt: skip
+                    yield _Frame(int(t), labelled, p, lab)
+        finally:
+            pf.close()
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise _lidar_error(exc, segment, path) from exc
 
 
 def _read_vehicle_poses(path: Path, segment: str) -> dict[int, np.ndarray]:
@@ -360,19 +427,23 @@ def _fit_segment(config: FitPlanesConfig, task: SegmentTask) -> dict[str, Any]:
 
     info = read_json(source / "segment.json")
     poses = _read_vehicle_poses(source / "poses.parquet", task.segment)
-    frames = _read_lidar(source / "lidar.parquet", task.segment)
+    lidar_path = source / "lidar.parquet"
+    index = _lidar_index(lidar_path, task.segment)
     ref_of_target, default_camera = _reference_cameras(info)
     regions = {int(c): Region.of(np.asarray(cal["vehicle_from_cam"]).reshape(4, 4))
                for c, cal in info["cameras"].items()}  # fmt: skip
     prior_of = {int(t): int(p) for t, p in (info.get("prior_of") or {}).items()}
-    labelled_stamps = [f.timestamp_us for f in frames if f.labelled]
+    labelled_stamps = [t for t, lab in index if lab]
     road = np.asarray(config.road_classes, dtype=np.int8)
 
     world_planes: dict[int, Plane] = {}
     rows: dict[int, dict[str, Any]] = {}
-    # Labelled frames first: the unlabelled ones lean on their planes.
-    order = [f for f in frames if f.labelled] + [f for f in frames if not f.labelled]
-    for frame in tqdm(order, desc=f"{task.segment[:24]} planes", unit="frame", leave=False, disable=None):
+    # Labelled frames first: the unlabelled ones lean on their planes. Streamed: one row group in memory.
+    passes = [_iter_lidar(lidar_path, task.segment, labelled) for labelled in (True, False)
+              if any(lab == labelled for _, lab in index)]  # fmt: skip
+    order = itertools.chain.from_iterable(passes)
+    for frame in tqdm(order, total=len(index), desc=f"{task.segment[:24]} planes", unit="frame", leave=False,
+                      disable=None):  # fmt: skip
         t = frame.timestamp_us
         camera = ref_of_target.get(t, default_camera)
         region = regions[camera]
@@ -483,7 +554,7 @@ def run(config: FitPlanesConfig) -> int:
     tasks = tasks_of(config.out, config.segments)
     out = stage_dir(config.out)
     write_json(out / "_CONFIG.json", config_as_dict(config))
-    results = run_segments(STAGE, out, tasks, lambda task: _fit_segment(config, task))
+    results = run_segments(STAGE, out, tasks, functools.partial(_fit_segment, config), config.execution)
     failed = [r for r in results if not r.ok]
     ok = [r.info for r in results if r.ok]
     total = sum(i.get("frames", 0) for i in ok)

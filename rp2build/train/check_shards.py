@@ -180,7 +180,7 @@ def markdown(report: dict[str, Any]) -> str:
              for m, t in report["training"].items()]),
         evaluate.markdown_report(report["evaluation"]).replace("# Evaluation on", "## Evaluation on", 1),
         "## Checks\n",
-        *(("- PASS " if c["ok"] else "- FAIL ") + c["check"] + "\n" for c in report["checks"]),
+        "".join(("- PASS " if c["ok"] else "- FAIL ") + c["check"] + "\n" for c in report["checks"]),
     ]  # fmt: skip
     return "\n".join(parts)
 

@@ -11,7 +11,9 @@ Writes into ``run_dir`` (default ``<data>/train/<model>``):
   the start is the error of the homography alone; it must fall as gamma is learnt.
 
 Convention: the sample order is a function of the seed and the step only (epoch ``e`` is
-``randperm(n, seed, e)``), so a resumed run sees the batches an uninterrupted one would.
+``randperm(n, seed, e)``), so a resumed run sees the batches an uninterrupted one would (and ends with the same
+weights). Only ``steps`` and the logistics may change on resumption; the learning-rate drop sits at
+``lr_drop_at * steps``, so a run extended past its drop follows another schedule than one planned that long.
 """
 
 from __future__ import annotations

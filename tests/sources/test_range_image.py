@@ -158,3 +158,23 @@ def test_fused_and_composed_sweep_correction_agree():
     np.testing.assert_allclose(a, b, atol=1e-9)
     with pytest.raises(ShapeError):
         ri.correct_sweep_from_pose_image(pts, pose_image, flat[:-1], inv)
+
+
+@pytest.mark.parametrize("per_column", [True, False])
+def test_fused_sweep_correction_matches_the_per_pixel_poses(per_column):
+    """The fused correction (one pose per column when the columns are constant, else per pixel) against
+    correct_sweep on the explicit (N, 4, 4) poses, ~15 km from the world origin."""
+    rng = np.random.default_rng(3)
+    h, w = 4, 9
+    column = np.column_stack([rng.normal(0, 0.02, w), rng.normal(0, 0.02, w), rng.uniform(-3, 3, w),
+                              15_000 + rng.normal(0, 1, w), -8_000 + rng.normal(0, 1, w), rng.normal(-650, 1, w)])
+    pose_image = np.repeat(column[None], h, axis=0).astype(np.float32)  # as stored
+    if not per_column:
+        pose_image[1, 2, 2] += 0.01
+    flat = np.sort(rng.choice(h * w, size=20, replace=False))
+    pts = rng.uniform(-50, 50, (20, 3))
+    frame = make_transform(_rz(0.7), [15_000.0, -8_000.0, -650.0])
+    expected = ri.correct_sweep(pts, ri.pose_image_to_transforms(pose_image, flat), invert_rigid(frame))
+    got = ri.correct_sweep_from_pose_image(pts, pose_image, flat, invert_rigid(frame))
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+    assert ri.correct_sweep_from_pose_image(pts[:0], pose_image, flat[:0], invert_rigid(frame)).shape == (0, 3)

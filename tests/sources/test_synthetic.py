@@ -243,8 +243,10 @@ def test_wild_encoding_reads_to_the_same_frames(plain, tmp_path):
             assert fa.cameras[cam].jpeg == fb.cameras[cam].jpeg
             assert np.allclose(fa.cameras[cam].world_from_vehicle, fb.cameras[cam].world_from_vehicle, atol=2e-3,
                                rtol=0)  # fmt: skip
-        assert fa.stats == fb.stats or (fa.stats.time_of_day, fa.stats.location) == (fb.stats.time_of_day,
-                                                                                     fb.stats.location)
+        assert fa.stats == fb.stats or (fa.stats.time_of_day, fa.stats.location) == (
+            fb.stats.time_of_day,
+            fb.stats.location,
+        )
         assert fa.lidar.points_vehicle.shape == fb.lidar.points_vehicle.shape
         assert np.abs(fa.lidar.points_vehicle - fb.lidar.points_vehicle).max() < 5e-3
         assert (fa.lidar.labels is None) == (fb.lidar.labels is None)

@@ -11,8 +11,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
+from rp2build.config import SamplingConfig
 from rp2build.errors import InputError
 from rp2build.geometry.frames import invert_rigid
+from rp2build.plan import INVALID_POSE, Pair, plan_pairs
 from rp2build.sources import range_image as ri
 from rp2build.sources import waymo_schema as ws
 from rp2build.sources.waymo_v2 import WaymoV2Dataset, _RowGroupStream, list_column_to_numpy
@@ -197,6 +199,111 @@ def test_timestamps_filter_and_flags(plain: Path):
 def test_labels_of_other_lasers_are_undefined(plain: Path):
     frame = next(_open(plain).iter_frames(lasers=(2,)))
     assert frame.lidar.labelled and not frame.lidar.labels.any()
+
+
+# --- non-finite poses and which frames have LiDAR ---------------------------------------------------------
+
+T = wf.timestamps(4)
+
+
+def _non_finite_pose_tables() -> dict[str, pa.Table]:
+    """Four frames, labels on 0 and 2; FRONT's camera pose of frame 1 has a NaN, the vehicle pose of frame 2 an inf."""
+    tables = wf.segment_tables(n_frames=4, labelled=(0, 2))
+
+    def poison(table: pa.Table, column: str, row: int, value: float) -> pa.Table:
+        rows = table[column].to_pylist()
+        rows[row][5] = value
+        return _replace(table, column, rows)
+
+    ci = tables[ws.CAMERA_IMAGE]
+    keys = list(zip(ci[ws.KEY_TIMESTAMP].to_pylist(), ci[ws.KEY_CAMERA].to_pylist(), strict=True))
+    tables[ws.CAMERA_IMAGE] = poison(ci, ws.CI_POSE, keys.index((T[1], 1)), np.nan)
+    tables[ws.VEHICLE_POSE] = poison(tables[ws.VEHICLE_POSE], ws.VP_WORLD_FROM_VEHICLE, 2, np.inf)
+    return tables
+
+
+@pytest.mark.parametrize("encoding", ["plain", "wild"])
+def test_non_finite_poses_read_through_as_nan(tmp_path: Path, encoding: str):
+    tables = _non_finite_pose_tables()
+    if encoding == "wild":
+        tables = wf.wild_tables(tables, seed=5)
+    wf.write_segment(tmp_path, tables)
+    seg = _open(tmp_path)
+    vehicle = seg.vehicle_poses()
+    assert list(vehicle) == T
+    assert vehicle[T[2]].shape == (4, 4) and np.isnan(vehicle[T[2]]).all()
+    for i in (0, 1, 3):
+        np.testing.assert_allclose(vehicle[T[i]], wf.vehicle_pose(i), atol=1e-3)
+    front = seg.camera_poses(1)
+    assert front[T[1]][0].shape == (4, 4) and np.isnan(front[T[1]][0]).all()
+    assert front[T[1]][1] == pytest.approx(T[1] * 1e-6 + 0.031)  # the pose time is still read
+    assert all(np.isfinite(pose).all() for t, (pose, _) in front.items() if t != T[1])
+    assert all(np.isfinite(pose).all() for pose, _ in seg.camera_poses(2).values())
+
+    frames = list(seg.iter_frames(cameras=(1, 2), lasers=(1, 2)))
+    assert [f.timestamp_us for f in frames] == T
+    assert np.isnan(frames[1].cameras[1].world_from_vehicle).all()
+    np.testing.assert_allclose(frames[1].cameras[2].world_from_vehicle, wf.camera_pose(1, 2), atol=1e-3)
+    assert np.isnan(frames[2].world_from_vehicle).all() and frames[2].lidar is None
+    assert frames[2].cameras[1].jpeg == wf.jpeg(2, 1)  # images of that frame are still there
+    for i in (0, 1, 3):
+        np.testing.assert_allclose(frames[i].lidar.points_vehicle, _expected_lidar(i)[0], atol=1e-2)
+        assert frames[i].lidar.labelled == (i == 0)
+
+
+def test_frame_with_non_finite_vehicle_pose_needs_no_lidar_rows(tmp_path: Path):
+    tables = _non_finite_pose_tables()
+    for component in (ws.LIDAR, ws.LIDAR_POSE, ws.LIDAR_SEGMENTATION):
+        table = tables[component]
+        tables[component] = table.filter(pc.not_equal(table[ws.KEY_TIMESTAMP], T[2]))
+    wf.write_segment(tmp_path, tables)
+    frames = list(_open(tmp_path).iter_frames(cameras=(), lasers=(1, 2), timestamps=T[1:]))
+    assert [f.lidar is None for f in frames] == [False, True, False]
+
+
+def test_plan_counts_a_non_finite_camera_pose_as_invalid_pose(tmp_path: Path):
+    wf.write_segment(tmp_path, _non_finite_pose_tables())
+    seg = _open(tmp_path)
+    sampling = SamplingConfig(pairs_training=0, pairs_validation=0)
+    front = plan_pairs(seg.frame_timestamps(), seg.camera_poses(1), seg.camera_calibration(1).vehicle_from_cam,
+                       wf.SPLIT, sampling, camera=1)  # fmt: skip
+    # FRONT's pose of frame 1 is NaN: the pairs (1, 0) and (2, 1) are invalid; the vehicle pose is not used.
+    assert front.skipped == {INVALID_POSE: 2} and front.candidates == 3
+    assert front.pairs == [Pair(1, T[3], T[2])]
+    left = plan_pairs(seg.frame_timestamps(), seg.camera_poses(2), seg.camera_calibration(2).vehicle_from_cam,
+                      wf.SPLIT, sampling, camera=2)  # fmt: skip
+    assert left.skipped == {} and [p.target_us for p in left.pairs] == T[1:]
+
+
+@pytest.mark.parametrize("component", [ws.VEHICLE_POSE, ws.CAMERA_IMAGE])
+def test_pose_of_another_length_still_raises(plain: Path, component: str):
+    column = ws.VP_WORLD_FROM_VEHICLE if component == ws.VEHICLE_POSE else ws.CI_POSE
+
+    def drop_last(t: pa.Table) -> pa.Table:
+        rows = t[column].to_pylist()
+        rows[-1] = rows[-1][:15]
+        i = t.column_names.index(column)
+        return t.set_column(i, column, pa.array(rows, type=pa.list_(pa.float64())))
+
+    _rewrite(plain, component, drop_last)
+    seg = _open(plain)
+    with pytest.raises(InputError, match="expected 16 values per row") as err:
+        seg.vehicle_poses()
+        seg.camera_poses(2)
+    _assert_names(err, plain, component)
+
+
+def test_lidar_timestamps(plain: Path, monkeypatch):
+    assert _open(plain).lidar_timestamps() == [T0, T1] == _open(plain).lidar_timestamps(2)
+    assert _open(plain).lidar_timestamps(3) == []
+    _rewrite(plain, ws.LIDAR_POSE, lambda t: t.filter(pc.not_equal(t[ws.KEY_TIMESTAMP], T0)))
+    _rewrite(plain, ws.LIDAR, lambda t: t.filter(pc.invert(pc.and_(pc.equal(t[ws.KEY_TIMESTAMP], T1),
+                                                                   pc.equal(t[ws.KEY_LASER], 2)))))  # fmt: skip
+    calls = _spy_reads(monkeypatch)
+    seg = _open(plain)
+    assert seg.lidar_timestamps(1) == [T1]  # TOP needs a lidar_pose row too
+    assert seg.lidar_timestamps(2) == [T0]
+    assert calls and all(c.startswith("key.") for _, cols in calls for c in cols)  # key columns only
 
 
 def test_wild_encoding_reads_like_the_plain_one(plain: Path, tmp_path: Path):

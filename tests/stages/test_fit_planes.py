@@ -233,7 +233,7 @@ def test_rerun_skips_and_a_killed_run_resumes_byte_identical(fitted, tmp_path):
 
 
 def test_another_process_gives_identical_bytes(fitted, tmp_path):
-    """open3d's RANSAC is only reproducible on one thread: a fresh process (other thread timing) must agree."""
+    """RANSAC is seeded and single-threaded: a fresh process (other thread timing) must give the same bytes."""
     copy = tmp_path / "process"
     shutil.copytree(fitted / "extract", copy / "extract")
     subprocess.run([sys.executable, "-m", "rp2build", "fit-planes", "--out", str(copy)], check=True,

@@ -68,7 +68,8 @@ def test_manifests_and_dataset_json(tmp_path):
         return [json.loads(x) for x in (tmp_path / "splits" / f"{name}.jsonl").read_text().splitlines()]
 
     train, val = lines("train"), lines("val")
-    assert [r["sample_id"] for r in train] == [f"seg_a/FRONT/{i}" for i in range(3)] + ["seg_b/FRONT/0", "seg_b/FRONT/1"]
+    expected = [f"seg_a/FRONT/{i}" for i in range(3)] + ["seg_b/FRONT/0", "seg_b/FRONT/1"]
+    assert [r["sample_id"] for r in train] == expected
     assert train[3] == {"sample_id": "seg_b/FRONT/0", "shard": "samples/training/seg_b.parquet", "row": 0}
     assert len(lines("train_city")) == 3 and len(lines("train_night")) == 2 and lines("train_suburb") == []
     assert [r["sample_id"] for r in val] == ["seg_c/FRONT/0"] and len(lines("val_highway")) == 1

@@ -35,6 +35,12 @@ Conventions (every module repeats the ones it relies on):
   frames ``index % 5 == 0`` only ([H, W, 2] = instance id, class).
 - ``stats``: time of day, location and weather from the config; counts of VEHICLE within 75 m (camera: in the
   FRONT field of view) and the configured PEDESTRIAN count per frame.
+- Scene (procedural from the seed): a textured road (multi-scale noise, tyre tracks, patches; lane markings are
+  mesh cells labelled 19), curbs, sidewalks or lawns, parked cars (body, cabin, wheels), buildings with windows,
+  street lights, signs, trees (trunk + crown), static pedestrians; layout ``highway`` (speed >= 15 m/s), ``city``
+  (``location_sf`` or >= 5 pedestrians) or ``suburb``. ``moving_cars`` other cars drive along the road (a leading
+  car in the ego lane, a neighbour, oncoming traffic); they are not in the static truth mesh:
+  ``raycast(..., time_s=t)`` places them at time ``t`` (LiDAR sees each at its column's firing time).
 
 Public API: :class:`SynthConfig`, :func:`run`, :class:`SyntheticSegment`, :func:`load_truth`,
 :class:`SegmentTruth`, :func:`raycast_depth`, :func:`raycast`; :class:`Drive` (format-independent frames for

@@ -7,6 +7,7 @@ Run: ``.venv/bin/python -m rp2build.sources.synthetic.bench [--frames 12] [--wid
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import shutil
 import time
@@ -26,13 +27,15 @@ def main() -> None:
     shutil.rmtree(args.out, ignore_errors=True)
     cfg = SynthConfig(out=args.out, frames=args.frames, width=args.width, height=args.height,
                       speed_mps=args.speed_mps, overwrite=True)  # fmt: skip
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = run(cfg)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"{result[0]}")
-    print(f"{args.frames} frames at {args.width}x{args.height} + TOP 64x2650: {dt:.1f} s "
-          f"({dt / args.frames:.2f} s/frame), peak RSS {rss_mb:.0f} MB")  # fmt: skip
+    print(f"{args.frames} frames at {args.width}x{args.height} + TOP 64x2650: wall {dt:.1f} s "
+          f"({dt / args.frames:.2f} s/frame), CPU {cpu:.1f} s, peak RSS {rss_mb:.0f} MB, "
+          f"{os.cpu_count()} cores, load average {load:.1f}")  # fmt: skip
 
 
 if __name__ == "__main__":

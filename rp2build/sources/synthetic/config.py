@@ -64,6 +64,11 @@ class SynthConfig:
         metadata={"help": "encode like files in the wild: float32 transforms, string sensor names, BROTLI, "
                           "small row groups, an extra 'index' column, shuffled rows"},
     )  # fmt: skip
+    format: Literal["waymo", "mcap-foxglove", "mcap-ros2", "mcap"] = field(
+        default="waymo",
+        metadata={"help": "waymo: Waymo v2 Parquet; mcap-foxglove / mcap-ros2: MCAP recordings (ROOT/<split>/"
+                          "<segment>.mcap); mcap: both families (ROOT/foxglove/..., ROOT/ros2/...)"},
+    )  # fmt: skip
     overwrite: bool = field(default=False, metadata={"help": "rewrite segments that are already complete"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 

@@ -97,7 +97,13 @@ def run(config: SynthConfig) -> list[SyntheticSegment]:
     specs = resolve_segments(config)
     out = []
     for spec in specs:
-        seg = write_segment(spec, config.out, overwrite=config.overwrite, progress=config.progress)
+        if config.format == "waymo":
+            seg = write_segment(spec, config.out, overwrite=config.overwrite, progress=config.progress)
+        else:
+            from rp2build.sources.synthetic.mcap_writer import families_of, write_segment_mcap
+
+            seg = write_segment_mcap(spec, config.out, families_of(config.format), overwrite=config.overwrite,
+                                     progress=config.progress)  # fmt: skip
         tqdm.write(f"rp2build synth: {seg}")
         out.append(seg)
     return out

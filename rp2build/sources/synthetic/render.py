@@ -450,8 +450,8 @@ class CameraRenderer:
         gloss[idx] = 0.7 * window
         if light.artificial:
             on = (rnd > 0.72) * window
-            emissive[idx] += np.array([0.6, 0.45, 0.25])[None, :] * (on * (0.3 + rnd))[:, None] * max(
-                light.artificial_gain, 0.3
+            emissive[idx] += (
+                np.array([0.6, 0.45, 0.25])[None, :] * (on * (0.3 + rnd))[:, None] * max(light.artificial_gain, 0.3)
             )
 
     # --- sensor ---------------------------------------------------------------------------------------------

@@ -321,16 +321,36 @@ def car_mesh(rng: np.random.Generator, instance: int) -> tuple[Mesh, float]:
     hx, hy = length / 2, width / 2
     body_top = 0.92 if style == 0 else 1.0
     attrs = dict(label=CAR, instance=instance, tex_origin=(0.0, 0.0, 0.0), tex_u=(1.0, 0.0, 0.0))
-    b.add_hexahedron(_box_corners(-hx, hx, -hy, hy, 0.28, body_top, top_x=(-hx + 0.12, hx - 0.2),
-                                  top_y=(-hy + 0.05, hy - 0.05)), material=Mat.CAR_PAINT, color=color, **attrs)
+    b.add_hexahedron(
+        _box_corners(-hx, hx, -hy, hy, 0.28, body_top, top_x=(-hx + 0.12, hx - 0.2), top_y=(-hy + 0.05, hy - 0.05)),
+        material=Mat.CAR_PAINT,
+        color=color,
+        **attrs,
+    )
     if style == 2:
-        cab = _box_corners(-hx + 0.15, hx - 0.9, -hy + 0.06, hy - 0.06, body_top, 2.0,
-                           top_x=(-hx + 0.2, hx - 1.35), top_y=(-hy + 0.12, hy - 0.12))
+        cab = _box_corners(
+            -hx + 0.15,
+            hx - 0.9,
+            -hy + 0.06,
+            hy - 0.06,
+            body_top,
+            2.0,
+            top_x=(-hx + 0.2, hx - 1.35),
+            top_y=(-hy + 0.12, hy - 0.12),
+        )
     else:
         roof = 1.45 if style == 0 else float(rng.uniform(1.65, 1.8))
         rear = -hx + (0.55 if style == 0 else 0.25)
-        cab = _box_corners(rear, hx - 1.25, -hy + 0.08, hy - 0.08, body_top, roof,
-                           top_x=(rear + (0.4 if style == 0 else 0.12), hx - 1.95), top_y=(-hy + 0.2, hy - 0.2))
+        cab = _box_corners(
+            rear,
+            hx - 1.25,
+            -hy + 0.08,
+            hy - 0.08,
+            body_top,
+            roof,
+            top_x=(rear + (0.4 if style == 0 else 0.12), hx - 1.95),
+            top_y=(-hy + 0.2, hy - 0.2),
+        )
     b.add_hexahedron(cab, material=Mat.CAR_GLASS, color=color, **attrs)
     wheel_frame = np.eye(4)
     wheel_frame[:3, :3] = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # prism axis along body y
@@ -650,8 +670,12 @@ def build_world(route: Route, layout: Layout, s_range_m: tuple[float, float], eg
             speed = -max(ego.speed_mps, 8.0) * rng.uniform(0.8, 1.1)
         if ego.speed_mps == 0.0 and not facing_back:
             speed = 0.0
-        susp = Suspension(pitch_amp_rad=0.003 * (speed != 0.0), roll_amp_rad=0.002 * (speed != 0.0),
-                          pitch_phase_rad=float(rng.uniform(0, 6.28)), roll_phase_rad=float(rng.uniform(0, 6.28)))
+        susp = Suspension(
+            pitch_amp_rad=0.003 * (speed != 0.0),
+            roll_amp_rad=0.002 * (speed != 0.0),
+            pitch_phase_rad=float(rng.uniform(0, 6.28)),
+            roll_phase_rad=float(rng.uniform(0, 6.28)),
+        )
         mover = Mover(route, ego.s0_m + ahead, speed, lat, facing_back, susp)
         dynamic.append(DynamicObject(mesh, mover, instance, length))
         instance += 1

@@ -110,8 +110,10 @@ class SegmentTruth:
         from rp2build.geometry.frames import CAM_FROM_OPTICAL
 
         name = CAMERA_NAMES[camera]
-        return self.camera_world_from_vehicle(camera)[frame] @ self.arrays[f"camera_{name}_vehicle_from_cam"] @ (
-            CAM_FROM_OPTICAL
+        return (
+            self.camera_world_from_vehicle(camera)[frame]
+            @ self.arrays[f"camera_{name}_vehicle_from_cam"]
+            @ (CAM_FROM_OPTICAL)
         )
 
     def plane(self, frame: int = 0) -> Plane:
@@ -227,8 +229,12 @@ def build_truth_params(drive) -> dict:
         "spec": drive.spec.as_dict(),
         "t0_us": int(drive.t0_us),
         "world_from_local": drive.world_from_local.tolist(),
-        "route": {"heading0_rad": r.heading0_rad, "curvature_per_m": r.curvature_per_m, "grad_x": r.plane.grad_x,
-                  "grad_y": r.plane.grad_y},  # fmt: skip
+        "route": {
+            "heading0_rad": r.heading0_rad,
+            "curvature_per_m": r.curvature_per_m,
+            "grad_x": r.plane.grad_x,
+            "grad_y": r.plane.grad_y,
+        },  # fmt: skip
         "layout": asdict(drive.layout),
         "ego_lateral_m": drive.ego.lateral_m,
         "timing": {
@@ -241,9 +247,12 @@ def build_truth_params(drive) -> dict:
             "labelled_frames": f"index % {drive_mod.LABEL_EVERY} == 0",
         },
         "lighting": {"time_of_day": drive.spec.time_of_day, "weather": drive.spec.weather},
-        "counts": {"static_triangles": drive.world.static.num_triangles, "moving_cars": len(drive.world.dynamic),
-                   "parked_cars": int(drive.world.parked_cars_local.shape[0]),
-                   "pedestrian_figures": int(drive.world.pedestrians_local.shape[0])},  # fmt: skip
+        "counts": {
+            "static_triangles": drive.world.static.num_triangles,
+            "moving_cars": len(drive.world.dynamic),
+            "parked_cars": int(drive.world.parked_cars_local.shape[0]),
+            "pedestrian_figures": int(drive.world.pedestrians_local.shape[0]),
+        },  # fmt: skip
     }
 
 
@@ -340,5 +349,3 @@ def raycast_depth(truth: SegmentTruth, optical_from_world: np.ndarray, K: np.nda
                   *, time_s: float | None = None) -> np.ndarray:  # fmt: skip
     """(height, width) float64 z-depth of an undistorted pinhole camera in the truth world (see :func:`raycast`)."""
     return raycast(truth, optical_from_world, K, width, height, time_s=time_s)[0]
-
-

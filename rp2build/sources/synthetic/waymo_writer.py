@@ -74,8 +74,10 @@ def _leaf(f: pa.Field) -> str:
 
 
 def _is_float_list(t: pa.DataType) -> bool:
-    return (pa.types.is_list(t) or pa.types.is_fixed_size_list(t)) and pa.types.is_float32(t.value_type) and (
-        not pa.types.is_fixed_size_list(t)
+    return (
+        (pa.types.is_list(t) or pa.types.is_fixed_size_list(t))
+        and pa.types.is_float32(t.value_type)
+        and (not pa.types.is_fixed_size_list(t))
     )
 
 
@@ -100,8 +102,9 @@ class _ComponentFile:
             floats = [leaves[f.name] for f in self.schema if _is_float_list(f.type)]
             options.update(
                 compression={leaf: ("none" if name == ws.CI_IMAGE else "zstd") for name, leaf in leaves.items()},
-                compression_level={leaf: (1 if component == ws.LIDAR else 5) for name, leaf in leaves.items()
-                                   if name != ws.CI_IMAGE},  # fmt: skip
+                compression_level={
+                    leaf: (1 if component == ws.LIDAR else 5) for name, leaf in leaves.items() if name != ws.CI_IMAGE
+                },  # fmt: skip
                 use_dictionary=[f.name for f in self.schema if pa.types.is_string(f.type)],
                 use_byte_stream_split=floats or False,
             )

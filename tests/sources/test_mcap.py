@@ -1,0 +1,341 @@
+"""Tests of the MCAP source: both families read into the Waymo records, builds agree with the Waymo build, bad input.
+
+One synthetic drive (6 frames, 320 x 214, FRONT, graded road) is written three ways from the same seed:
+Waymo v2 Parquet, a Foxglove MCAP and a ROS 2 MCAP (``rp2build synth --format mcap``). The MCAP recordings carry
+no labels (the road plane comes from the unlabelled fit), their images are stamped at the exposure (45 ms after
+the Waymo frame timestamp) and their clouds are raw sweeps with per-point times.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from rp2build import cli
+from rp2build.config import BuildSamplesConfig, ExtractConfig, FitPlanesConfig, SamplingConfig, VerifyConfig
+from rp2build.errors import ConfigError, InputError
+from rp2build.geometry.frames import invert_rigid
+from rp2build.geometry.parallax import apply_homography
+from rp2build.io.samples import iter_sample_rows
+from rp2build.sources import open_dataset
+from rp2build.sources.mcap import McapDataset
+from rp2build.sources.mcap.ros2_msgs import message_definition
+from rp2build.sources.synthetic import SynthConfig, run
+from rp2build.sources.synthetic.mcap_writer import FOXGLOVE, ROS2, ROS2_BASE_HEIGHT_M, mcap_config, recording_path
+from rp2build.sources.waymo_v2 import WaymoV2Dataset
+from rp2build.stages import build_samples, extract, fit_planes, verify
+
+DRIVE = dict(frames=6, width=320, height=214, grade_percent=3.0, cross_slope_percent=1.5, seed=7, progress=False)
+EVERY_PAIR = SamplingConfig(pairs_training=0, pairs_validation=0)
+CROP, RESIZE = (0, 22, 320, 192), (320, 192)
+#: Exposure of the FRONT camera after the sweep start (the Waymo frame timestamp), microseconds.
+FRONT_OFFSET_US = 45_000
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory) -> dict[str, Any]:
+    root = tmp_path_factory.mktemp("mcap_drive")
+    (seg,) = run(SynthConfig(out=str(root / "mcap"), format="mcap", **DRIVE))
+    run(SynthConfig(out=str(root / "waymo"), **DRIVE))
+    return {
+        "root": root,
+        "segment": seg.segment,
+        "waymo": root / "waymo",
+        FOXGLOVE: recording_path(root / "mcap" / FOXGLOVE, "training", seg.segment),
+        ROS2: recording_path(root / "mcap" / ROS2, "training", seg.segment),
+    }
+
+
+def mcap_segment(path: Path, family: str, **overrides: Any):
+    ds = McapDataset(str(path), mcap_config(family, **overrides))
+    (name,) = ds.segments("training")
+    return ds.open_segment("training", name)
+
+
+def waymo_segment(drive):
+    return WaymoV2Dataset(str(drive["waymo"])).open_segment("training", drive["segment"])
+
+
+# --- records -----------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
+def test_both_families_give_the_waymo_records(drive, family):
+    seg, ref = mcap_segment(drive[family], family), waymo_segment(drive)
+    assert seg.name == drive["segment"] and seg.stats() == {} and seg.labelled_timestamps() == []
+    cal, want = seg.camera_calibration(1), ref.camera_calibration(1)
+    for name in ("f_u_px", "f_v_px", "c_u_px", "c_v_px", "width_px", "height_px"):
+        assert getattr(cal, name) == pytest.approx(getattr(want, name), abs=1e-12), name
+    assert np.allclose(cal.distortion, want.distortion, atol=1e-15)
+    assert np.allclose(cal.vehicle_from_cam, want.vehicle_from_cam, atol=1e-12)  # optical frame -> Waymo cam
+    lidar = seg.lidar_calibration(1)
+    assert np.allclose(lidar.vehicle_from_lidar, ref.lidar_calibration(1).vehicle_from_lidar, atol=1e-12)
+    assert lidar.beam_inclinations_rad.shape == (64,)  # one per ring, from the first cloud
+    assert lidar.beam_inclinations_rad[[0, -1]] == pytest.approx([-0.306 + 0.35 / 128, 0.044 - 0.35 / 128], abs=1e-5)
+
+    # Frames are the FRONT images: 45 ms after the Waymo sweep starts; poses agree with the Waymo camera poses
+    # (odom is the drive's local frame: compare motion relative to the first frame).
+    stamps = seg.frame_timestamps()
+    assert stamps == [t + FRONT_OFFSET_US for t in ref.frame_timestamps()]
+    mine, theirs = seg.camera_poses(1), ref.camera_poses(1)
+    a0, b0 = mine[stamps[0]][0], theirs[stamps[0] - FRONT_OFFSET_US][0]
+    for t in stamps:
+        pose, pose_s = mine[t]
+        want_pose, want_s = theirs[t - FRONT_OFFSET_US]
+        assert pose_s == pytest.approx(want_s, abs=1e-6)
+        assert np.abs(invert_rigid(a0) @ pose - invert_rigid(b0) @ want_pose).max() < 1e-4
+        assert np.allclose(seg.vehicle_poses()[t], pose)  # the frame pose is the FRONT camera's
+    assert set(seg.lidar_timestamps(1)) == set(stamps) and seg.lidar_timestamps(2) == []
+
+    # Same JPEG bytes; LiDAR points motion-compensated to the image time land where the Waymo reader's do.
+    frames = list(seg.iter_frames(cameras=(1,), lasers=(1,), timestamps=stamps[2:4]))
+    ref_frames = list(ref.iter_frames(cameras=(1,), lasers=(1,), timestamps=[t - FRONT_OFFSET_US for t in stamps[2:4]]))
+    assert [f.timestamp_us for f in frames] == stamps[2:4]
+    for f, g in zip(frames, ref_frames, strict=True):
+        assert f.cameras[1].jpeg == g.cameras[1].jpeg and f.lidar.labels is None
+        p = f.lidar.points_vehicle
+        q = g.lidar.points_vehicle  # same sweep, same point order (rows of the range image)
+        assert p.shape == q.shape
+        a = invert_rigid(a0) @ f.world_from_vehicle
+        b = invert_rigid(b0) @ g.world_from_vehicle
+        err = np.linalg.norm((p @ a[:3, :3].T + a[:3, 3]) - (q @ b[:3, :3].T + b[:3, 3]), axis=1)
+        assert np.percentile(err, 99) < 2e-3 and err.max() < 5e-3
+
+
+def test_poses_from_the_tf_tree_and_from_base_link_with_its_height_are_the_same(drive):
+    odom = mcap_segment(drive[ROS2], ROS2)
+    from_tf = mcap_segment(drive[ROS2], ROS2, pose_topic="")
+    from_link = mcap_segment(drive[ROS2], ROS2, base_frame="base_link", base_height_m=ROS2_BASE_HEIGHT_M)
+    t = odom.frame_timestamps()
+    for other in (from_tf, from_link):
+        assert other.frame_timestamps() == t
+        assert np.abs(np.stack([other.vehicle_poses()[s] - odom.vehicle_poses()[s] for s in t])).max() < 1e-7
+        assert np.allclose(other.camera_calibration(1).vehicle_from_cam, odom.camera_calibration(1).vehicle_from_cam)
+
+
+def test_extrinsics_published_on_tf_only_count_as_static(drive, tmp_path):
+    from types import SimpleNamespace
+
+    def change(schema, channel, message):
+        if channel.topic == "/tf_static":  # a Foxglove habit: every transform on /tf
+            channel = SimpleNamespace(topic="/tf", message_encoding=channel.message_encoding)
+        return schema, channel, message.data
+
+    moved = mcap_segment(rewrite(drive[FOXGLOVE], tmp_path / "x.mcap", change), FOXGLOVE)
+    ref = mcap_segment(drive[FOXGLOVE], FOXGLOVE)
+    assert np.allclose(moved.camera_calibration(1).vehicle_from_cam, ref.camera_calibration(1).vehicle_from_cam)
+    assert np.allclose(moved.lidar_calibration(1).vehicle_from_lidar, ref.lidar_calibration(1).vehicle_from_lidar)
+    assert moved.frame_timestamps() == ref.frame_timestamps()
+
+
+# --- builds ------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def builds(drive, tmp_path_factory) -> dict[str, Path]:
+    outs = {}
+    for name, inp, mcap in (("waymo", drive["waymo"], None), (FOXGLOVE, drive[FOXGLOVE], mcap_config(FOXGLOVE)),
+                            (ROS2, drive[ROS2].parent.parent, mcap_config(ROS2))):  # fmt: skip
+        out = tmp_path_factory.mktemp(f"build_{name}")
+        kw = {} if mcap is None else {"mcap": mcap}
+        assert extract.run(ExtractConfig(input=str(inp), out=str(out), sampling=EVERY_PAIR, **kw)) == 0
+        assert fit_planes.run(FitPlanesConfig(out=str(out))) == 0
+        assert build_samples.run(BuildSamplesConfig(out=str(out), crop=CROP, resize=RESIZE)) == 0
+        outs[name] = out
+    return outs
+
+
+def sample_rows(out: Path) -> list[dict]:
+    cols = ["sample_id", "timestamp_target_us", "timestamp_source_us", "homography", "plane_normal_source",
+            "plane_normal_target", "camera_height_source_m", "camera_height_target_m", "plane_source"]  # fmt: skip
+    return [r for s in sorted((out / "samples").glob("*/*.parquet")) for r in iter_sample_rows(s, columns=cols)]
+
+
+@pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
+def test_mcap_builds_agree_with_the_waymo_build(builds, family):
+    mine, ref = sample_rows(builds[family]), sample_rows(builds["waymo"])
+    assert len(mine) == len(ref) == 5
+    # Road pixels of the target image's lower half (the road ahead), mapped through both homographies.
+    u, v = np.meshgrid(np.linspace(0.0, 319.0, 17), np.linspace(110.0, 191.0, 9))
+    grid = np.column_stack([u.ravel(), v.ravel()])
+    for a, b in zip(mine, ref, strict=True):
+        assert a["timestamp_target_us"] == b["timestamp_target_us"] + FRONT_OFFSET_US
+        assert a["timestamp_source_us"] == b["timestamp_source_us"] + FRONT_OFFSET_US
+        ha, hb = a["homography"].reshape(3, 3), b["homography"].reshape(3, 3)
+        assert np.linalg.norm(apply_homography(ha, grid) - apply_homography(hb, grid), axis=1).max() < 0.5
+        for key in ("plane_normal_source", "plane_normal_target"):
+            assert np.degrees(np.arccos(np.clip(a[key] @ b[key], -1.0, 1.0))) < 0.3
+        assert a["camera_height_target_m"] == pytest.approx(b["camera_height_target_m"], abs=0.01)
+    fit = pq.read_table(
+        next((builds[family] / "fit_planes").glob("*/*/planes.parquet")), columns=["ok", "method"]
+    ).to_pydict()
+    assert all(fit["ok"]) and set(fit["method"]) == {"prior_ground"}  # no labels: the unlabelled fit
+
+
+@pytest.mark.parametrize("name", ["waymo", FOXGLOVE, ROS2])
+def test_verify_passes_on_every_build(builds, name):
+    report = verify.verify(VerifyConfig(out=str(builds[name])))
+    assert report.ok, report.text(builds[name])
+    assert cli.main(["verify", str(builds[name])]) == 0
+
+
+def test_cli_extract_reads_a_single_recording_with_the_mcap_options(drive, tmp_path):
+    out = tmp_path / "out"
+    argv = ["extract", "--input", str(drive[ROS2]), "--out", str(out), "--base-frame", "base_footprint",
+            "--recording-split", "validation", "--pairs-validation", "2"]  # fmt: skip
+    assert cli.main(argv) == 0
+    unit = out / "extract" / "validation" / drive["segment"]
+    assert (unit / "_DONE.json").is_file() and (unit / "lidar.parquet").is_file()
+    assert cli.config_from_argv("extract", argv[1:]).mcap.base_frame == "base_footprint"
+
+
+def test_open_dataset_picks_the_reader(drive, tmp_path):
+    assert isinstance(open_dataset(str(drive["waymo"])), WaymoV2Dataset)
+    ds = open_dataset(str(drive[FOXGLOVE]))
+    assert isinstance(ds, McapDataset) and ds.splits() == ["training"] and ds.segments("training") == [drive["segment"]]
+    folder = tmp_path / "drives"
+    (folder / "validation").mkdir(parents=True)
+    shutil.copy(drive[FOXGLOVE], folder / "a.mcap")
+    shutil.copy(drive[FOXGLOVE], folder / "validation" / "b.mcap")
+    ds = open_dataset(str(folder), mcap_config(FOXGLOVE, recording_split="testing"))
+    assert ds.splits() == ["validation", "testing"] and ds.segments("testing") == ["a"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no .mcap recording"):
+        McapDataset(str(tmp_path / "empty"))
+    with pytest.raises(InputError, match="MCAP input not found"):
+        McapDataset(str(tmp_path / "nothing.mcap"))
+    with pytest.raises(ConfigError, match="one of each per camera"):
+        McapDataset(str(folder), mcap_config(FOXGLOVE, camera_ids=(1, 2)))
+
+
+# --- bad input ---------------------------------------------------------------------------------------------------
+
+
+def rewrite(src: Path, dst: Path, change: Callable[[Any, Any, Any], tuple[Any, Any, bytes] | None]) -> Path:
+    """Copy an MCAP message by message; ``change(schema, channel, message)`` returns ``(schema, channel, data)``
+    to write (the inputs, or edited ones: schemas as ``(name, encoding, data)``) or None to drop the message."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        reader = make_reader(fin)
+        writer = Writer(fout)
+        writer.start(profile=reader.get_header().profile, library="test")
+        schemas: dict[tuple, int] = {}
+        channels: dict[tuple, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            out = change(schema, channel, message)
+            if out is None:
+                continue
+            sch, chan, data = out
+            key = (sch.name, sch.encoding, sch.data) if not isinstance(sch, tuple) else sch
+            if key not in schemas:
+                schemas[key] = writer.register_schema(*key)
+            ckey = (chan.topic, chan.message_encoding, schemas[key])
+            if ckey not in channels:
+                channels[ckey] = writer.register_channel(chan.topic, chan.message_encoding, schemas[key])
+            writer.add_message(channels[ckey], message.log_time, data, message.publish_time)
+        writer.finish()
+    return dst
+
+
+def keep(schema, channel, message):
+    return schema, channel, message.data
+
+
+def error_of(path: Path, family: str, **overrides: Any) -> str:
+    seg = mcap_segment(path, family, **overrides)
+    with pytest.raises(InputError) as exc:
+        seg.camera_calibrations()
+        seg.lidar_calibrations()
+        list(seg.iter_frames(cameras=(1,), lasers=(1,)))
+    return str(exc.value)
+
+
+@pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
+def test_an_unknown_schema_names_topic_time_and_schema(drive, family, tmp_path):
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    raw = ("sensor_msgs/msg/Image", "ros2msg", message_definition("sensor_msgs/Image").encode()) if family == ROS2 \
+        else ("foxglove.RawImage", "protobuf", build_file_descriptor_set(RawImage).SerializeToString())  # fmt: skip
+
+    def change(schema, channel, message):
+        return (raw if channel.topic.endswith("/compressed") else schema), channel, message.data
+
+    text = error_of(rewrite(drive[family], tmp_path / "x.mcap", change), family)
+    assert "topic /camera/front/image_raw/compressed at t=1" in text and raw[0] in text
+    assert "expected sensor_msgs/msg/CompressedImage, foxglove.CompressedImage" in text
+
+
+@pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
+def test_a_missing_topic_is_named(drive, family):
+    text = error_of(drive[family], family, points_topic="/velodyne_points")
+    assert "topic /velodyne_points (the point cloud topic) is not in the recording (recording from t=" in text
+    assert "/lidar/top/points" in text  # the topics it has
+
+
+def test_a_missing_transform_names_both_frames_and_the_time(drive, tmp_path):
+    from mcap_ros2._dynamic import serialize_dynamic  # the encoder mcap_ros2.writer uses
+    from mcap_ros2.decoder import DecoderFactory
+
+    decoders = DecoderFactory()
+
+    def change(schema, channel, message):
+        if channel.topic != "/tf_static":
+            return keep(schema, channel, message)
+        msg = decoders.decoder_for(channel.message_encoding, schema)(message.data)
+        msg.transforms = [t for t in msg.transforms if t.child_frame_id != "lidar_top"]
+        encode = serialize_dynamic(schema.name, schema.data.decode())[schema.name]
+        return schema, channel, encode(msg)
+
+    text = error_of(rewrite(drive[ROS2], tmp_path / "x.mcap", change), ROS2)
+    assert "topic /lidar/top/points at t=1" in text and "cloud frame lidar_top" in text
+    assert "no static transform base_footprint <- lidar_top (they are not connected" in text
+
+
+@pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
+def test_an_image_without_calibration_names_the_image_topic_and_time(drive, family, tmp_path):
+    path = rewrite(drive[family], tmp_path / "x.mcap",
+                   lambda s, c, m: None if c.topic.endswith("camera_info") else keep(s, c, m))  # fmt: skip
+    text = error_of(path, family)
+    assert "camera FRONT (1): the images on /camera/front/image_raw/compressed (first at t=1" in text
+    assert "have no calibration: no message on /camera/front/camera_info" in text
+
+
+def test_frame_conventions_are_checked(drive):
+    text = error_of(drive[FOXGLOVE], FOXGLOVE, camera_frames="body")
+    assert "camera frame camera_front_optical_frame is not a body frame (REP 103" in text
+    assert "looks like an optical frame" in text
+    # base_link is 0.33 m above the road in the ROS 2 recording: the ground check catches a missing height.
+    text = error_of(drive[ROS2], ROS2, base_frame="base_link")
+    assert re.search(r"the road ahead lies at z = -0\.[23]\d m .*base_height_m to about 0\.[23]\d", text), text
+    assert "topic /lidar/top/points at t=1" in text
+
+
+def test_a_bad_recording_fails_its_segment_in_extract(drive, tmp_path):
+    folder = tmp_path / "in" / "training"
+    folder.mkdir(parents=True)
+    rewrite(drive[FOXGLOVE], folder / "bad.mcap", lambda s, c, m: None if c.topic == "/tf_static" else keep(s, c, m))
+    out = tmp_path / "out"
+    assert extract.run(ExtractConfig(input=str(tmp_path / "in"), out=str(out), mcap=mcap_config(FOXGLOVE))) == 1
+    failed = (out / "extract" / "_failed" / "training__bad.json").read_text()
+    assert "camera_front_optical_frame" in failed and "base_link" in failed
+
+
+def test_synth_mcap_is_deterministic_and_skips_complete_segments(tmp_path):
+    tiny = dict(frames=1, width=64, height=43, moving_cars=0, progress=False, format="mcap-ros2")
+    assert cli.config_from_argv("synth", ["--format", "mcap-ros2"]).format == "mcap-ros2"
+    (a,) = run(SynthConfig(out=str(tmp_path / "a"), **tiny))
+    (b,) = run(SynthConfig(out=str(tmp_path / "b"), **tiny))
+    (again,) = run(SynthConfig(out=str(tmp_path / "a"), **tiny))
+    pa, pb = Path(a.paths["mcap-ros2"]), Path(b.paths["mcap-ros2"])
+    assert pa == tmp_path / "a" / "training" / f"{a.segment}.mcap" and Path(a.truth_json).is_file()
+    assert pa.read_bytes() == pb.read_bytes() and not a.skipped and again.skipped
