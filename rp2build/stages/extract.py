@@ -39,7 +39,7 @@ from rp2build.errors import ConfigError, StageError
 from rp2build.geometry.camera import Intrinsics, normalize_pixels, project_distorted, undistort_normalized
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
 from rp2build.io.atomic import atomic_path, is_done, mark_done, read_marker, reset_unit, write_json
-from rp2build.plan import NO_LIDAR, merge_plans, nearest_labelled, plan_pairs
+from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures
 from rp2build.sources import waymo_schema as ws
@@ -239,19 +239,10 @@ def keep_mask(
 
 
 def _lidar_timestamps(segment: Any, lasers: Sequence[int]) -> set[int]:
-    """Frames with a ``lidar`` row for every laser (and, for TOP, a ``lidar_pose`` row): key columns only.
-
-    Uses ``segment.lidar_timestamps(laser)`` when the reader has it, else the reader's key index.
-    """
-    public = getattr(segment, "lidar_timestamps", None)
+    """Frames with a ``lidar`` row for every laser (and, for TOP, a ``lidar_pose`` row): key columns only."""
     have: set[int] | None = None
     for laser in lasers:
-        if public is not None:
-            stamps = set(public(laser))
-        else:
-            stamps = set(segment._file(ws.LIDAR).key_index().timestamps(laser))
-            if laser == 1:
-                stamps &= set(segment._file(ws.LIDAR_POSE).key_index().timestamps(1))
+        stamps = set(segment.lidar_timestamps(laser))
         have = stamps if have is None else have & stamps
     return have or set()
 
@@ -525,7 +516,10 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         velocities = {cam: segment.camera_velocities(cam) for cam in sorted({*cameras, feature_camera})}
         stats = segment.stats()
         labelled = sorted(int(t) for t in segment.labelled_timestamps())
-        with_lidar = _lidar_timestamps(segment, lasers)
+        # A frame whose vehicle pose is not finite has no usable LiDAR (its sweep cannot be placed): it can be
+        # neither a target nor a prior, and is counted as an invalid pose.
+        bad_vehicle_pose = {t for t, pose in vehicle_poses.items() if not np.all(np.isfinite(pose))}
+        with_lidar = _lidar_timestamps(segment, lasers) - bad_vehicle_pose
         features = segment_features(stamps, velocities[feature_camera], stats)
 
         views = {cam: CameraView.of(calibrations[cam], config.visibility_margin_px) for cam in cameras}
@@ -534,7 +528,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         prior_candidates = [t for t in labelled if t in with_lidar]
 
         # Plan; a target whose LiDAR turns out empty is excluded and the plan redone (rare: empty range images).
-        unusable = {t: NO_LIDAR for t in stamps if t not in with_lidar}
+        unusable = {t: INVALID_POSE if t in bad_vehicle_pose else NO_LIDAR for t in stamps if t not in with_lidar}
         bar = tqdm(desc=f"{task.segment[:24]} lidar", unit="frame", leave=False, disable=None)
         while True:
             plan = merge_plans(

@@ -55,7 +55,11 @@ class TrainConfig:
     ssim_alpha: float = _f(0.85, "alpha of the photometric loss: alpha (1 - SSIM) / 2 + (1 - alpha) L1")
     smooth_beta: float = _f(10.0, "beta of the edge weights exp(-beta |grad I_t|) of the smoothness loss")
     gamma_clip: float = _f(1.0, "the losses clamp gamma to [-clip, clip] before computing the residual flow")
-    seed: int = _f(0, "seed of the initial weights and of the sample order")
+    augment: bool = _f(
+        True, "photometric augmentation of the network's input (same jitter on both images; losses on the originals)"
+    )
+    ema_decay: float = _f(0.99, "the checkpoint's weights are an exponential moving average of this decay (0: off)")
+    seed: int = _f(0, "seed of the initial weights, the sample order and the augmentation")
     threads: int = _f(2, "torch CPU threads")
     workers: int = _f(0, "DataLoader worker processes (0: decode in the main process)")
     cache: bool = _f(True, "keep decoded, resized samples in memory after their first use")

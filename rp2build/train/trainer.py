@@ -2,7 +2,8 @@
 
 Writes into ``run_dir`` (default ``<data>/train/<model>``):
 
-- ``last.pt``: model weights, optimiser state, step, the resolved config and the :class:`ModelSpec`
+- ``last.pt``: model weights (the moving average of ``ema_decay``; the raw weights and the optimiser state for
+  resuming), step, the resolved config and the :class:`ModelSpec`
   (written atomically every ``checkpoint_every`` steps and at the end; a rerun resumes from it, a finished run
   is not redone);
 - ``log.jsonl``: the mean losses of every ``log_every`` steps;
@@ -11,9 +12,10 @@ Writes into ``run_dir`` (default ``<data>/train/<model>``):
   the start is the error of the homography alone; it must fall as gamma is learnt.
 
 Convention: the sample order is a function of the seed and the step only (epoch ``e`` is
-``randperm(n, seed, e)``), so a resumed run sees the batches an uninterrupted one would (and ends with the same
-weights). Only ``steps`` and the logistics may change on resumption; the learning-rate drop sits at
-``lr_drop_at * steps``, so a run extended past its drop follows another schedule than one planned that long.
+``randperm(n, seed, e)``) and so is the augmentation (:func:`augment`), so a resumed run sees the batches an
+uninterrupted one would (and ends with the same weights). Only ``steps`` and the logistics may change on
+resumption; the learning-rate drop sits at ``lr_drop_at * steps``, so a run extended past its drop follows
+another schedule than one planned that long.
 """
 
 from __future__ import annotations
@@ -92,6 +94,39 @@ class BatchOrder:
         return [self._perm(i // self.n)[i % self.n] for i in range(first, first + self.batch_size)]
 
 
+def augment(target: torch.Tensor, warped: torch.Tensor, seed: int, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Photometric jitter of a batch, the same for both images of a sample (the geometry is untouched).
+
+    Per sample: gamma in [0.8, 1.25], contrast in [0.7, 1.3] about the target's mean, brightness in [0.7, 1.3],
+    channel gains in [0.9, 1.1], and with probability 1/2 a haze (blend towards a grey of 0.5 .. 0.9 by up to
+    0.35), clipped to [0, 1]. Drawn from ``torch.Generator().manual_seed(seed * 1_000_003 + step)``.
+
+    Args:
+        target, warped: (B, 3, H, W) in [0, 1].
+
+    Returns:
+        The jittered pair (new tensors).
+    """
+    b = target.shape[0]
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + step + 7_919)
+
+    def uniform(lo: float, hi: float, *shape: int) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(b, *shape, generator=gen)
+
+    gamma, contrast, bright = uniform(0.8, 1.25, 1, 1, 1), uniform(0.7, 1.3, 1, 1, 1), uniform(0.7, 1.3, 1, 1, 1)
+    gains = uniform(0.9, 1.1, 3, 1, 1)
+    haze = uniform(0.0, 0.35, 1, 1, 1) * (torch.rand(b, 1, 1, 1, generator=gen) < 0.5)
+    grey = uniform(0.5, 0.9, 1, 1, 1)
+    mean = target.clamp(min=0).pow(gamma).mean(dim=(1, 2, 3), keepdim=True)
+
+    def jitter(x: torch.Tensor) -> torch.Tensor:
+        y = (x.clamp(min=0).pow(gamma) - mean) * contrast + mean
+        y = y * bright * gains
+        return ((1 - haze) * y + haze * grey).clamp(0.0, 1.0)
+
+    return jitter(target), jitter(warped)
+
+
 class _StepSampler(torch.utils.data.Sampler):
     """Batches of steps ``start .. stop - 1`` (a batch sampler for a DataLoader with workers)."""
 
@@ -120,11 +155,13 @@ def _check_resumable(saved: dict[str, Any], config: TrainConfig, path: Path) -> 
         )
 
 
-def save_checkpoint(path: Path, model: torch.nn.Module, optimiser: Any, step: int, config: TrainConfig) -> None:
-    """Write a checkpoint atomically."""
+def save_checkpoint(path: Path, model: torch.nn.Module, optimiser: Any, step: int, config: TrainConfig,
+                    average: torch.nn.Module | None = None) -> None:  # fmt: skip
+    """Write a checkpoint atomically: ``model`` holds the averaged weights when there are some, else the raw ones."""
     state = {
         "step": step,
-        "model": model.state_dict(),
+        "model": (average if average is not None else model).state_dict(),
+        "raw_model": model.state_dict(),
         "optimiser": optimiser.state_dict() if optimiser is not None else None,
         "config": _resolved(config),
         "spec": model_spec(config).as_dict(),
@@ -186,6 +223,11 @@ def train(config: TrainConfig) -> dict[str, Any]:
     weights = loss_weights(config)
     torch.manual_seed(config.seed)
     model = make_model(model_spec(config))
+    average = None
+    if config.ema_decay > 0:
+        average = make_model(model_spec(config))
+        average.load_state_dict(model.state_dict())
+        average.requires_grad_(False)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, betas=(0.9, 0.999))
     ckpt = run_dir / "last.pt"
     log_path = run_dir / "log.jsonl"
@@ -195,7 +237,9 @@ def train(config: TrainConfig) -> dict[str, Any]:
     if config.resume and ckpt.is_file():
         state = torch.load(ckpt, map_location="cpu", weights_only=False)
         _check_resumable(state["config"], config, ckpt)
-        model.load_state_dict(state["model"])
+        model.load_state_dict(state["raw_model"])
+        if average is not None:
+            average.load_state_dict(state["model"])
         if state.get("optimiser") is not None:
             optimiser.load_state_dict(state["optimiser"])
         start = int(state["step"])
@@ -228,12 +272,19 @@ def train(config: TrainConfig) -> dict[str, Any]:
         lr = config.lr if step < drop_step else config.lr * 0.1
         for group in optimiser.param_groups:
             group["lr"] = lr
-        losses = total_loss(model(batch["image_target"], batch["image_source_warped"]), batch, weights)
+        inputs = (batch["image_target"], batch["image_source_warped"])
+        if config.augment:
+            inputs = augment(*inputs, config.seed, step)
+        losses = total_loss(model(*inputs), batch, weights)
         if not torch.isfinite(losses["total"]):
             raise StageError(f"step {step}: the loss is not finite ({ {k: float(v) for k, v in losses.items()} })")
         optimiser.zero_grad(set_to_none=True)
         losses["total"].backward()
         optimiser.step()
+        if average is not None:
+            with torch.no_grad():
+                for pa, pm in zip(average.parameters(), model.parameters(), strict=True):
+                    pa.lerp_(pm, 1.0 - config.ema_decay)
         values = {k: float(v.detach()) for k, v in losses.items()}
         for k, v in values.items():
             running[k] = v if k not in running else 0.9 * running[k] + 0.1 * v
@@ -246,7 +297,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
                 fh.write(json.dumps(line) + "\n")
             window, window_n = {k: 0.0 for k in LOSS_NAMES}, 0
         if done % config.checkpoint_every == 0 and done != stop:
-            save_checkpoint(ckpt, model, optimiser, done, config)
+            save_checkpoint(ckpt, model, optimiser, done, config, average)
         if bar is not None:
             bar.update(1)
             bar.set_postfix({k: f"{running[k]:.4f}" for k in LOSS_NAMES})
@@ -254,7 +305,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
         bar.close()
     seconds = time.monotonic() - t0
     if stop > start or not ckpt.is_file():
-        save_checkpoint(ckpt, model, optimiser, stop, config)
+        save_checkpoint(ckpt, model, optimiser, stop, config, average)
     summary = {
         "model": config.model,
         "steps": stop,
@@ -263,7 +314,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
         "samples": len(dataset),
         "probe_samples": len(probe["sample_id"]),
         "probe_start": summary_before,
-        "probe_end": probe_losses(model, probe, weights),
+        "probe_end": probe_losses(average if average is not None else model, probe, weights),
         "checkpoint": str(ckpt),
         "config": _resolved(config),
     }

@@ -242,6 +242,26 @@ def test_a_frame_without_lidar_is_not_planned(synth_root, tmp_path):
     assert [t.name for t in (out / "extract").glob("training/*")] == []  # --segments selected one
 
 
+def test_a_nan_vehicle_pose_is_counted_not_fatal(synth_root, tmp_path):
+    """A frame whose vehicle pose is NaN can be neither a target nor a prior; the segment still completes."""
+    root = copy_root(synth_root, tmp_path / "root")
+    seg = segment_names(root, "training")[0]
+    path = ws.component_path(str(root), "training", ws.VEHICLE_POSE, seg)
+    rows = pq.read_table(path).to_pylist()
+    rows.sort(key=lambda r: r[ws.KEY_TIMESTAMP])
+    bad = rows[5][ws.KEY_TIMESTAMP]  # a labelled frame of the fixture (labels on frames 0 and 5)
+    rows[5][ws.VP_WORLD_FROM_VEHICLE] = [float("nan")] * 16
+    pq.write_table(pa.Table.from_pylist(rows, schema=pq.read_schema(path)), path)
+    out = tmp_path / "out"
+    assert extract.run(config(root, out, segments=(seg,))) == 0
+    unit = out / "extract" / "training" / seg
+    info = read_json(unit / "segment.json")
+    assert bad not in {t for _c, t, _s in info["plan"]["pairs"]}
+    assert bad not in set(info["prior_of"].values())
+    assert info["plan"]["skipped"] == {"invalid_pose": 1}
+    assert bad not in pq.read_table(unit / "lidar.parquet").column("timestamp_us").to_pylist()
+
+
 def test_help_lists_the_options(capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(["extract", "--help"])
