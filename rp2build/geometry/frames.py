@@ -94,6 +94,17 @@ def invert_rigid(transform: object) -> np.ndarray:
     return out
 
 
+def invert_rigid_many(transforms: object) -> np.ndarray:
+    """Invert a stack of rigid transforms exactly: (N, 4, 4) ``b_from_a`` from (N, 4, 4) ``a_from_b``."""
+    mats = as_array("transforms", transforms, (None, 4, 4), finite=False)  # NaN rows (unknown poses) stay NaN
+    out = np.zeros_like(mats)
+    rot_t = np.transpose(mats[:, :3, :3], (0, 2, 1))
+    out[:, :3, :3] = rot_t
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", rot_t, mats[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def compose(*transforms: object) -> np.ndarray:
     """Product of transforms left to right: ``compose(a_from_b, b_from_c) = a_from_c``."""
     if not transforms:

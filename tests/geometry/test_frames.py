@@ -128,3 +128,13 @@ def test_check_rigid_rejects_reflection_and_scale():
 def test_make_transform_rejects_nan():
     with pytest.raises(ShapeError):
         frames.make_transform(np.eye(3), [0.0, np.nan, 0.0])
+
+
+def test_invert_rigid_many_matches_one_by_one():
+    rng = np.random.default_rng(3)
+    stack = np.stack([frames.make_transform(frames.rotation_from_rpy(*rng.uniform(-3, 3, 3)), rng.normal(0, 1e4, 3))
+                      for _ in range(5)])
+    inv = frames.invert_rigid_many(stack)
+    for a, b in zip(stack, inv, strict=True):
+        np.testing.assert_allclose(b, frames.invert_rigid(a), atol=1e-9)
+        np.testing.assert_allclose(a @ b, np.eye(4), atol=1e-9)

@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from rp2build.geometry.frames import invert_rigid
+from rp2build.geometry.frames import invert_rigid, invert_rigid_many
 from rp2build.geometry.quaternion import interpolate_rigid
 from rp2build.sources.mcap.messages import PoseMsg, TransformMsg
 
@@ -152,7 +152,7 @@ class TransformTree:
                 edge, good = interpolate_rigid(stamps, mats, times, max_gap=self.max_gap_ns)
                 ok &= good
             if not forward:
-                edge = _invert_many(edge)  # NaN rows stay NaN (not ok)
+                edge = invert_rigid_many(edge)  # NaN rows stay NaN (not ok)
             out = np.einsum("nij,njk->nik", edge, out)
         out[~ok] = np.nan
         return out, ok
@@ -166,15 +166,6 @@ class TransformTree:
         if not spans:
             return None
         return int(max(s[0] for s in spans)), int(min(s[1] for s in spans))
-
-
-def _invert_many(t: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(t)
-    rt = np.transpose(t[:, :3, :3], (0, 2, 1))
-    out[:, :3, :3] = rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", rt, t[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
 
 
 class PoseTrack:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rp2build.geometry.frames import rotation_from_rpy
+from rp2build.geometry.frames import invert_rigid_many, rotation_from_rpy
 from rp2build.sources.synthetic.raycast import Caster
 from rp2build.sources.synthetic.scene import LIDAR_DROPOUT, LIDAR_REFLECTIVITY
 from rp2build.sources.synthetic.sensors import LidarRig
@@ -96,7 +96,7 @@ def sweep(caster: Caster, rig: LidarRig, ego: Mover, world_from_local: np.ndarra
     object_from_local = None
     groups = None
     if movers:
-        object_from_local = np.stack([_invert_many(m.local_from_body(taus)) for m in movers])  # (K, W, 4, 4)
+        object_from_local = np.stack([invert_rigid_many(m.local_from_body(taus)) for m in movers])  # (K, W, 4, 4)
         groups = np.tile(np.arange(w), h)
     hits = caster.cast(origins.reshape(-1, 3), dirs.reshape(-1, 3), object_from_local, groups)
     t = hits.t
@@ -133,11 +133,3 @@ def sweep(caster: Caster, rig: LidarRig, ego: Mover, world_from_local: np.ndarra
         points_local=points.reshape(h, w, 3),
     )
 
-
-def _invert_many(t: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(t)
-    rt = np.transpose(t[:, :3, :3], (0, 2, 1))
-    out[:, :3, :3] = rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", rt, t[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
