@@ -9,12 +9,13 @@ MINI_INPUT := $(MINI)/waymo_v2
 MINI_OUT := $(MINI)/dataset
 BENCH := build/bench
 
-.PHONY: help setup dataset test lint bench clean distclean libusb
+.PHONY: help setup dataset test lint bench check-shards clean distclean libusb
 
 help:
 	@echo "make dataset   set up .venv if missing, build the synthetic mini dataset end to end, verify it"
 	@echo "make test      set up .venv if missing, run the test suite"
 	@echo "make lint      ruff check"
+	@echo "make check-shards  train RPANet and GammaNet on the mini dataset, evaluate against the baselines (minutes)"
 	@echo "make bench     time the build of full-resolution synthetic segments against the codec floor"
 	@echo "make clean     remove build outputs; make distclean also removes .venv"
 
@@ -48,6 +49,10 @@ dataset: $(MINI_INPUT)/_DONE.json
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Train the bundled networks on the mini dataset and evaluate them with the zero and geometry baselines.
+check-shards: dataset
+	$(BIN)/rp2build check-shards --data $(MINI_OUT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -80,6 +80,29 @@ COMMANDS: dict[str, Command] = {
         "verify",
         positional=("out",),
     ),
+    "train": Command(
+        "train RPANet (or GammaNet) on a split of a built dataset: Adam, checkpoints, seeded",
+        "rp2build.train.config:TrainConfig",
+        "rp2build.train.trainer:run",
+        "train",
+    ),
+    "eval": Command(
+        "the paper's metrics of a checkpoint, --method zero or --method geometry on a split; table, JSON, Markdown",
+        "rp2build.train.config:EvalConfig",
+        "rp2build.train.evaluate:run",
+        "eval",
+    ),
+    "preview": Command(
+        "PNG panels of samples (source, warped, rebuilt target, target, gamma/height/depth) and OUT/dataset.md",
+        "rp2build.train.config:PreviewConfig",
+        "rp2build.viz.preview:run",
+        positional=("out",),
+    ),
+    "check-shards": Command(
+        "train RPANet and GammaNet, evaluate them with the zero and geometry baselines, check the margins",
+        "rp2build.train.config:CheckShardsConfig",
+        "rp2build.train.check_shards:run",
+    ),
 }
 
 

@@ -31,6 +31,43 @@ def sparse_l1(gamma: torch.Tensor, gt_gamma: torch.Tensor, gt_mask: torch.Tensor
     return diff.sum() / gt_mask.sum().clamp(min=1.0)
 
 
+def reduced_points(batch: dict, index: int, height: int, width: int) -> torch.Tensor:
+    """(1, N, 2) float32 ground-truth points of sample ``index`` in the pixels of a (height, width) map.
+
+    Convention: ``u' = (u + 0.5) sx - 0.5`` with ``sx = width / W`` of the stored image (pixel centres).
+    """
+    full_w, full_h = (int(v) for v in batch["full_size"][index])
+    uv = torch.tensor(np.asarray(batch["points_uv"][index], np.float32))
+    sx, sy = width / full_w, height / full_h
+    return torch.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], dim=-1)[None]
+
+
+def sparse_l1_points(gamma: torch.Tensor, batch: dict) -> torch.Tensor:
+    """Mean ``|gamma(p) - gamma*|`` over every ground-truth point, ``gamma`` sampled bilinearly at the point.
+
+    The loss sees each point at its sub-pixel position, as the evaluation does, instead of one point per cell.
+
+    Args:
+        gamma: (B, 1, H, W) predicted map; ``batch`` a collated batch (``points_uv``, ``points_gamma``,
+            ``full_size``).
+
+    Returns:
+        () tensor; 0 without points.
+    """
+    _, _, h, w = gamma.shape
+    total, count = gamma.new_zeros(()), 0
+    for i in range(gamma.shape[0]):
+        pts = reduced_points(batch, i, h, w)
+        ok = inside(pts, h, w)[0]
+        if not bool(ok.any()):
+            continue
+        pred = sample_at(gamma[i : i + 1], pts[:, ok])[0, 0]
+        gt = torch.tensor(np.asarray(batch["points_gamma"][i], np.float32))[ok]
+        total = total + (pred - gt).abs().sum()
+        count += int(ok.sum())
+    return total / max(count, 1)
+
+
 def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03**2) -> torch.Tensor:
     """Per-pixel SSIM over 3 x 3 windows (reflection padding), as monodepth2; (B, C, H, W) in [0, 1] -> same shape."""
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
@@ -137,6 +174,7 @@ class LossWeights:
     alpha: float = 0.85
     beta: float = 10.0
     gamma_clip: float = 1.0
+    sparse_at: str = "cells"  # "cells": the dense maps (sparse_l1); "points": every point, bilinear (sparse_l1_points)
 
 
 def total_loss(gamma: torch.Tensor, batch: dict, weights: LossWeights) -> dict[str, torch.Tensor]:
@@ -152,7 +190,10 @@ def total_loss(gamma: torch.Tensor, batch: dict, weights: LossWeights) -> dict[s
     err = photometric_error(target, torch.nan_to_num(recon), weights.alpha)
     photo = (err * valid).sum() / valid.sum().clamp(min=1.0)
     smooth = smoothness_loss(flow, target, weights.beta)
-    sparse = sparse_l1(gamma, batch["gt_gamma"], batch["gt_mask"])
+    if weights.sparse_at == "points":
+        sparse = sparse_l1_points(gamma, batch)
+    else:
+        sparse = sparse_l1(gamma, batch["gt_gamma"], batch["gt_mask"])
     total = weights.sparse * sparse + weights.photo * photo + weights.smooth * smooth
     return {"total": total, "sparse": sparse, "photo": photo, "smooth": smooth}
 
@@ -176,10 +217,7 @@ def photometric_at_points(batch: dict, gamma_points: list | None = None, min_abs
     _, _, h, w = target.shape
     out = []
     for i in range(target.shape[0]):
-        full_w, full_h = (int(v) for v in batch["full_size"][i])
-        sx, sy = w / full_w, h / full_h
-        uv = torch.tensor(np.asarray(batch["points_uv"][i], np.float32))
-        uv = torch.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], dim=-1)[None]
+        uv = reduced_points(batch, i, h, w)
         gam = batch["points_gamma"][i] if gamma_points is None else gamma_points[i]
         gam = torch.tensor(np.asarray(gam, np.float32))[None]
         flow = residual_flow(uv, gam, batch["K"][i : i + 1], batch["T"][i : i + 1], batch["d_s"][i : i + 1])

@@ -29,8 +29,8 @@ from torch import nn
 
 from rp2build.train.attention import LocalCrossAttention
 
-#: Per-channel normalisation of the RGB inputs (ImageNet-like; the network is trained from scratch).
-_MEAN, _STD = 0.45, 0.225
+#: Floor of the per-image standard deviation in :func:`_normalise` (a flat image is not blown up).
+_MIN_STD = 0.02
 #: Gamma of the road is 0 and of most objects well below 1; the output layer is scaled down by this.
 _GAMMA_SCALE = 0.1
 
@@ -87,8 +87,15 @@ class GammaHead(nn.Module):
         return F.interpolate(gamma_half, size=size, mode="bilinear", align_corners=False)
 
 
-def _normalise(image: torch.Tensor) -> torch.Tensor:
-    return (image - _MEAN) / _STD
+def _normalise(target: torch.Tensor, warped: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both images standardised with the target's per-channel mean and standard deviation (per sample).
+
+    The same affine map for both keeps their photometric relation; it removes the global brightness, contrast
+    and colour cast of a scene (dusk, rain), which carry no geometry.
+    """
+    mean = target.mean(dim=(2, 3), keepdim=True)
+    std = target.std(dim=(2, 3), keepdim=True).clamp(min=_MIN_STD)
+    return (target - mean) / std, (warped - mean) / std
 
 
 @dataclass(frozen=True)
@@ -121,12 +128,13 @@ class RPANet(nn.Module):
         self.head = GammaHead(3 * c + 2, c)
 
     def forward(self, target: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
-        half_t, f_t = self.encoder(_normalise(target))
+        target, warped = _normalise(target, warped)
+        half_t, f_t = self.encoder(target)
         if self.spec.stop_gradient:
             with torch.no_grad():
-                _, f_w = self.encoder(_normalise(warped))
+                _, f_w = self.encoder(warped)
         else:
-            _, f_w = self.encoder(_normalise(warped))
+            _, f_w = self.encoder(warped)
         y, attention = self.attention(f_t, f_w)
         soft_offset = self.attention.expected_offset(attention)
         return self.head(torch.cat([f_t, y, soft_offset], 1), half_t, target.shape[-2:])
@@ -142,7 +150,7 @@ class GammaNet(nn.Module):
         self.head = GammaHead(2 * spec.channels, spec.channels)
 
     def forward(self, target: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
-        half, quarter = self.encoder(torch.cat([_normalise(target), _normalise(warped)], 1))
+        half, quarter = self.encoder(torch.cat(_normalise(target, warped), 1))
         return self.head(quarter, half, target.shape[-2:])
 
 

@@ -35,6 +35,7 @@ from rp2build.train.config import TrainConfig
 from rp2build.train.dataset import ParallaxDataset, collate
 from rp2build.train.losses import LossWeights, total_loss
 from rp2build.train.models import ModelSpec, make_model
+from rp2build.train.parallax import pixel_grid
 
 #: Fields of TrainConfig that may change between a run and its resumption.
 _RESUMABLE = frozenset({"steps", "progress", "resume", "checkpoint_every", "log_every", "workers", "cache", "threads"})
@@ -63,6 +64,7 @@ def loss_weights(config: TrainConfig) -> LossWeights:
         alpha=config.ssim_alpha,
         beta=config.smooth_beta,
         gamma_clip=config.gamma_clip,
+        sparse_at=config.sparse_at,
     )
 
 
@@ -94,20 +96,24 @@ class BatchOrder:
         return [self._perm(i // self.n)[i % self.n] for i in range(first, first + self.batch_size)]
 
 
-def augment(target: torch.Tensor, warped: torch.Tensor, seed: int, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+def augment(batch: dict, seed: int, step: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Photometric jitter of a batch, the same for both images of a sample (the geometry is untouched).
 
     Per sample: gamma in [0.8, 1.25], contrast in [0.7, 1.3] about the target's mean, brightness in [0.7, 1.3],
-    channel gains in [0.9, 1.1], and with probability 1/2 a haze (blend towards a grey of 0.5 .. 0.9 by up to
-    0.35), clipped to [0, 1]. Drawn from ``torch.Generator().manual_seed(seed * 1_000_003 + step)``.
+    channel gains in [0.9, 1.1]; with probability 1/2 a uniform haze (blend towards a grey of 0.5 .. 0.9 by up to
+    0.35); with probability 1/2 a fog that grows with the distance along the road plane,
+    ``1 - exp(-Z_road(p) / fog_m)``, ``Z_road = d_t / (n_t . K^-1 p)`` (sky and horizon: full fog), ``fog_m`` in
+    [30, 300] m. Clipped to [0, 1]. Drawn from ``torch.Generator().manual_seed(seed * 1_000_003 + step + 7919)``.
 
     Args:
-        target, warped: (B, 3, H, W) in [0, 1].
+        batch: a collated batch (``image_target``, ``image_source_warped`` (B, 3, H, W) in [0, 1]; ``K``, ``n_t``,
+            ``d_t`` for the fog).
 
     Returns:
-        The jittered pair (new tensors).
+        The jittered ``(target, warped)`` (new tensors).
     """
-    b = target.shape[0]
+    target, warped = batch["image_target"], batch["image_source_warped"]
+    b, _, h, w = target.shape
     gen = torch.Generator().manual_seed(seed * 1_000_003 + step + 7_919)
 
     def uniform(lo: float, hi: float, *shape: int) -> torch.Tensor:
@@ -117,12 +123,21 @@ def augment(target: torch.Tensor, warped: torch.Tensor, seed: int, step: int) ->
     gains = uniform(0.9, 1.1, 3, 1, 1)
     haze = uniform(0.0, 0.35, 1, 1, 1) * (torch.rand(b, 1, 1, 1, generator=gen) < 0.5)
     grey = uniform(0.5, 0.9, 1, 1, 1)
+    fog_m = uniform(30.0, 300.0, 1, 1, 1)
+    foggy = torch.rand(b, 1, 1, 1, generator=gen) < 0.5
+    coeff = torch.linalg.solve(batch["K"].transpose(1, 2), batch["n_t"][..., None])[..., 0]  # n_t . K^-1 p~
+    grid = pixel_grid(b, h, w)
+    c = coeff[:, None, None]
+    ray_dot_n = grid[..., 0] * c[..., 0] + grid[..., 1] * c[..., 1] + c[..., 2]
+    z_road = torch.where(ray_dot_n > 1e-6, batch["d_t"][:, None, None] / ray_dot_n.clamp(min=1e-6), 1e4)[:, None]
+    fog = torch.where(foggy, 1.0 - torch.exp(-z_road / fog_m), torch.zeros(()))
     mean = target.clamp(min=0).pow(gamma).mean(dim=(1, 2, 3), keepdim=True)
 
     def jitter(x: torch.Tensor) -> torch.Tensor:
         y = (x.clamp(min=0).pow(gamma) - mean) * contrast + mean
         y = y * bright * gains
-        return ((1 - haze) * y + haze * grey).clamp(0.0, 1.0)
+        y = (1 - haze) * y + haze * grey
+        return ((1 - fog) * y + fog * grey).clamp(0.0, 1.0)
 
     return jitter(target), jitter(warped)
 
@@ -274,7 +289,7 @@ def train(config: TrainConfig) -> dict[str, Any]:
             group["lr"] = lr
         inputs = (batch["image_target"], batch["image_source_warped"])
         if config.augment:
-            inputs = augment(*inputs, config.seed, step)
+            inputs = augment(batch, config.seed, step)
         losses = total_loss(model(*inputs), batch, weights)
         if not torch.isfinite(losses["total"]):
             raise StageError(f"step {step}: the loss is not finite ({ {k: float(v) for k, v in losses.items()} })")

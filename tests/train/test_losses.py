@@ -13,6 +13,7 @@ from rp2build.train.losses import (
     photometric_loss,
     smoothness_loss,
     sparse_l1,
+    sparse_l1_points,
     ssim,
     total_loss,
 )
@@ -34,6 +35,18 @@ def test_sparse_l1_hand_value():
     # (|0.1 - 0| + |0.2 - 0.5| + |0.4 - 1.0|) / 3
     assert float(sparse_l1(gamma, gt, mask)) == pytest.approx(1.0 / 3.0, rel=1e-6)
     assert float(sparse_l1(gamma, gt, torch.zeros_like(mask))) == 0.0
+
+
+def test_sparse_l1_at_points_hand_value():
+    # a map of 4 x 4 for stored 8 x 8 images: u' = (u + 0.5) / 2 - 0.5; gamma(u', v') = 0.1 u'
+    gamma = (0.1 * torch.arange(4.0)).expand(1, 1, 4, 4).clone()
+    batch = {
+        "full_size": torch.tensor([[8, 8]]),
+        "points_uv": [np.array([[1.5, 2.0], [4.5, 1.0], [20.0, 1.0], [3.0, 0.0]])],  # u' = 0.5, 2.0; 3rd, 4th outside
+        "points_gamma": [np.array([0.0, 0.3, 5.0, 5.0], np.float32)],
+    }
+    # (|0.05 - 0| + |0.2 - 0.3|) / 2
+    assert float(sparse_l1_points(gamma, batch)) == pytest.approx(0.075, rel=1e-5)
 
 
 def test_ssim_and_photometric_error_hand_values():
@@ -87,7 +100,7 @@ def test_total_loss_is_the_weighted_sum(tiny_dataset):
     ds = ParallaxDataset(tiny_dataset, "train", scale=0.5)
     batch = collate([ds[0], ds[1]])
     gamma = batch["gt_gamma"] * batch["gt_mask"] + 0.01
-    weights = LossWeights(sparse=2.0, photo=0.5, smooth=3.0)
+    weights = LossWeights(sparse=2.0, photo=0.5, smooth=3.0, sparse_at="cells")
     losses = total_loss(gamma, batch, weights)
     want = 2.0 * losses["sparse"] + 0.5 * losses["photo"] + 3.0 * losses["smooth"]
     torch.testing.assert_close(losses["total"], want)

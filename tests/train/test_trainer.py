@@ -59,3 +59,15 @@ def test_gammanet_trains_and_loads(tiny_dataset, tmp_path):
     assert trainer.run(_config(tiny_dataset, tmp_path / "g", model="gammanet", workers=1)) == 0
     model, state = trainer.load_model(tmp_path / "g" / "last.pt")
     assert state["spec"]["model"] == "gammanet" and state["step"] == 2 and not model.training
+
+
+def test_augmentation_is_seeded_and_the_same_for_both_images(tiny_dataset):
+    from rp2build.train.dataset import ParallaxDataset, collate
+
+    batch = collate([ParallaxDataset(tiny_dataset, "train", scale=0.5)[i] for i in range(4)])
+    batch["image_source_warped"] = batch["image_target"].clone()
+    t1, w1 = trainer.augment(batch, seed=0, step=5)
+    t2, _ = trainer.augment(batch, seed=0, step=5)
+    t3, _ = trainer.augment(batch, seed=0, step=6)
+    assert torch.equal(t1, w1) and torch.equal(t1, t2) and not torch.equal(t1, t3)
+    assert t1.shape == batch["image_target"].shape and float(t1.min()) >= 0.0 and float(t1.max()) <= 1.0
