@@ -51,7 +51,7 @@ class TrainConfig:
     lr_drop_at: float = _f(0.7, "divide the learning rate by 10 after this fraction of the steps (1: never)")
     weight_sparse: float = _f(1.0, "lambda_s: sparse L1 on gamma at the ground-truth points")
     sparse_at: Literal["points", "cells"] = _f(
-        "cells", "points: gamma sampled bilinearly at every ground-truth point; cells: the nearest point per cell"
+        "points", "points: gamma sampled bilinearly at every ground-truth point; cells: the nearest point per cell"
     )
     weight_photo: float = _f(1.0, "lambda_p: photometric loss between I_t and I_s^w sampled at p_t + u_res")
     weight_smooth: float = _f(0.05, "lambda_sm: second-order edge-aware smoothness of u_res (pixels)")

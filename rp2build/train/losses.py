@@ -174,7 +174,7 @@ class LossWeights:
     alpha: float = 0.85
     beta: float = 10.0
     gamma_clip: float = 1.0
-    sparse_at: str = "cells"  # "cells": the dense maps (sparse_l1); "points": every point, bilinear (sparse_l1_points)
+    sparse_at: str = "points"  # "points": every point, bilinear (sparse_l1_points); "cells": the dense maps
 
 
 def total_loss(gamma: torch.Tensor, batch: dict, weights: LossWeights) -> dict[str, torch.Tensor]:

@@ -8,10 +8,11 @@
 
 Convention: inputs are (B, 3, H, W) RGB in [0, 1] at the training scale; the encoder ends at 1/4 (the
 attention works there: at the default scale 0.25 a feature pixel is 16 pixels of the stored 960 x 512 image,
-and a 9 x 9 field reaches +-64 of them), the head goes down to 1/16 and back up to 1/2 with a skip from the
-encoder, gamma comes out at 1/2 and is upsampled bilinearly to (H, W) with pixel-centre
-alignment (``align_corners=False``: ``u' = (u + 0.5) s - 0.5``). The last layer starts at zero, so an untrained
-network predicts gamma = 0 (the road everywhere: the homography alone).
+and a 9 x 9 field reaches +-64 of them), the head goes down to 1/16 and back up to the input resolution with
+skips from the encoder at 1/2 and 1 (bilinear upsampling with pixel-centre alignment, ``align_corners=False``:
+``u' = (u + 0.5) s - 0.5``), and gamma comes out at (H, W). The last layer starts at zero, so an untrained
+network predicts gamma = 0 (the road everywhere: the homography alone). Both images are standardised with the
+target's per-channel mean and standard deviation before the encoder (:func:`_normalise`).
 
 Query side: the paper takes Q from the source features. Here Q comes from the target, so that the attended
 output lives on the target pixel grid, where gamma and ``u_res`` are defined (``GEOMETRY.md``); the match of
@@ -44,23 +45,26 @@ def _up(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 
 class Encoder(nn.Module):
-    """(B, in_ch, H, W) -> features at 1/2 (B, c, H/2, W/2) and at 1/4 (B, 2c, H/4, W/4)."""
+    """(B, in_ch, H, W) -> features at 1 (B, c/2, H, W), 1/2 (B, c, H/2, W/2) and 1/4 (B, 2c, H/4, W/4)."""
 
     def __init__(self, in_channels: int, channels: int):
         super().__init__()
         c = channels
-        self.to_half = nn.Sequential(_conv(in_channels, c // 2), _conv(c // 2, c, 2), _conv(c, c))
+        self.to_full = _conv(in_channels, c // 2)
+        self.to_half = nn.Sequential(_conv(c // 2, c, 2), _conv(c, c))
         self.to_quarter = nn.Sequential(_conv(c, 2 * c, 2), _conv(2 * c, 2 * c))
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        half = self.to_half(x)
-        return half, self.to_quarter(half)
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        full = self.to_full(x)
+        half = self.to_half(full)
+        return full, half, self.to_quarter(half)
 
 
 class GammaHead(nn.Module):
-    """Feature fusion: features at 1/4 (B, in_ch) and the encoder's 1/2 skip (B, c) -> gamma (B, 1, H, W).
+    """Feature fusion: features at 1/4 (B, in_ch), the encoder's skips at 1/2 (B, c) and 1 (B, c/2) -> gamma.
 
-    A U-Net from 1/4 down to 1/16 and back up to 1/2; gamma is predicted at 1/2 and upsampled bilinearly.
+    A U-Net from 1/4 down to 1/16 and back up to the input resolution, where gamma (B, 1, H, W) is predicted (so
+    that the far road, a few rows near the horizon, is not blurred with what stands on it).
     """
 
     def __init__(self, in_channels: int, channels: int):
@@ -72,19 +76,20 @@ class GammaHead(nn.Module):
         self.up1 = nn.Sequential(_conv(4 * c, 2 * c), _conv(2 * c, 2 * c))
         self.up0 = nn.Sequential(_conv(4 * c, 2 * c), _conv(2 * c, 2 * c))
         self.up_half = nn.Sequential(_conv(3 * c, c), _conv(c, c))
-        self.out = nn.Conv2d(c, 1, 3, 1, 1)
+        self.up_full = nn.Sequential(_conv(c + c // 2, c // 2), _conv(c // 2, c // 2))
+        self.out = nn.Conv2d(c // 2, 1, 3, 1, 1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, x: torch.Tensor, skip_half: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, skip_half: torch.Tensor, skip_full: torch.Tensor) -> torch.Tensor:
         x0 = self.fuse(x)
         x1 = self.down1(x0)
         x2 = self.down2(x1)
         y1 = self.up1(torch.cat([_up(x2, x1), x1], 1))
         y0 = self.up0(torch.cat([_up(y1, x0), x0], 1))
         yh = self.up_half(torch.cat([_up(y0, skip_half), skip_half], 1))
-        gamma_half = _GAMMA_SCALE * self.out(yh)
-        return F.interpolate(gamma_half, size=size, mode="bilinear", align_corners=False)
+        yf = self.up_full(torch.cat([_up(yh, skip_full), skip_full], 1))
+        return _GAMMA_SCALE * self.out(yf)
 
 
 def _normalise(target: torch.Tensor, warped: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -129,15 +134,15 @@ class RPANet(nn.Module):
 
     def forward(self, target: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
         target, warped = _normalise(target, warped)
-        half_t, f_t = self.encoder(target)
+        full_t, half_t, f_t = self.encoder(target)
         if self.spec.stop_gradient:
             with torch.no_grad():
-                _, f_w = self.encoder(warped)
+                f_w = self.encoder(warped)[2]
         else:
-            _, f_w = self.encoder(warped)
+            f_w = self.encoder(warped)[2]
         y, attention = self.attention(f_t, f_w)
         soft_offset = self.attention.expected_offset(attention)
-        return self.head(torch.cat([f_t, y, soft_offset], 1), half_t, target.shape[-2:])
+        return self.head(torch.cat([f_t, y, soft_offset], 1), half_t, full_t)
 
 
 class GammaNet(nn.Module):
@@ -150,8 +155,8 @@ class GammaNet(nn.Module):
         self.head = GammaHead(2 * spec.channels, spec.channels)
 
     def forward(self, target: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
-        half, quarter = self.encoder(torch.cat(_normalise(target, warped), 1))
-        return self.head(quarter, half, target.shape[-2:])
+        full, half, quarter = self.encoder(torch.cat(_normalise(target, warped), 1))
+        return self.head(quarter, half, full)
 
 
 def make_model(spec: ModelSpec) -> nn.Module:
