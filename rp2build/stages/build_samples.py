@@ -24,10 +24,8 @@ buffers one row group of encoded rows. Same input and config give byte-identical
 from __future__ import annotations
 
 import functools
-import io
 import math
 import shutil
-import zipfile
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -48,6 +46,7 @@ from rp2build.geometry.parallax import road_homography
 from rp2build.geometry.plane import CameraPlane, Plane, plane_in_camera
 from rp2build.geometry.projection import project_sparse
 from rp2build.io.atomic import is_done, mark_done, read_json, read_marker, reset_unit, write_bytes, write_json
+from rp2build.io.npz import npz_bytes
 from rp2build.io.samples import ShardWriter, encode_image, table_rows
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
@@ -531,18 +530,6 @@ def _row_values(a: np.ndarray) -> list[float]:
     return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
 
 
-def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    """``np.savez_compressed`` layout with fixed zip timestamps (byte-identical for equal arrays)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name in sorted(arrays):
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            member = io.BytesIO()
-            np.lib.format.write_array(member, np.array(arrays[name], order="C"), allow_pickle=False)
-            zf.writestr(info, member.getvalue(), compress_type=zipfile.ZIP_DEFLATED, compresslevel=6)
-    return buf.getvalue()
-
 
 def _dense(gt: GroundTruth, values: np.ndarray, width: int, height: int) -> np.ndarray:
     out = np.full((height, width), np.nan, np.float32)
@@ -673,7 +660,7 @@ class _SegmentBuilder:
                 writer.add(row)
                 if config.npz:
                     name = f"{CAMERA_NAMES[cam]}_{t}.npz"
-                    write_bytes(npz_root / name, _npz_bytes(arrays))
+                    write_bytes(npz_root / name, npz_bytes(arrays))
                     stats["npz"] += 1
         if writer.rows == 0:
             shard.unlink(missing_ok=True)

@@ -24,7 +24,6 @@ The ``.json`` holds the resolved segment spec, the route and road layout, the ti
 
 from __future__ import annotations
 
-import io
 import json
 import zipfile
 from dataclasses import asdict, dataclass
@@ -37,6 +36,7 @@ from rp2build.geometry.checks import as_array
 from rp2build.geometry.frames import invert_rigid
 from rp2build.geometry.plane import Plane
 from rp2build.io.atomic import write_bytes
+from rp2build.io.npz import npz_bytes
 from rp2build.sources.records import CAMERA_NAMES
 from rp2build.sources.synthetic.raycast import Caster
 from rp2build.sources.synthetic.scene import Mesh
@@ -255,18 +255,6 @@ def build_truth_params(drive) -> dict:
         },  # fmt: skip
     }
 
-
-def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    """A deterministic ``.npz`` (fixed zip timestamps, sorted names, deflate), readable by ``np.load``."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name in sorted(arrays):
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            data = io.BytesIO()
-            np.lib.format.write_array(data, np.ascontiguousarray(arrays[name]), allow_pickle=False)
-            zf.writestr(info, data.getvalue())
-    return buf.getvalue()
 
 
 def write_truth(root: str | Path, split: str, segment: str, arrays: dict[str, np.ndarray], params: dict) -> None:
