@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 from rp2build import __version__
 from rp2build.errors import ConfigError, Rp2Error
+from rp2build.extras import extra_for_missing, install_hint, require
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,7 @@ class Command:
     section: str | None = None  # table of the pipeline file, None: no --config
     positional: tuple[str, ...] = ()
     pipeline_field: str | None = None  # a field naming a pipeline file whose shared tables fill nested configs
+    needs: tuple[str, str] | None = None  # (module, extra) the command cannot run without
 
 
 COMMANDS: dict[str, Command] = {
@@ -35,6 +37,7 @@ COMMANDS: dict[str, Command] = {
         "write a synthetic drive in the exact Waymo v2 layout (with its truth), for tests and demos",
         "rp2build.sources.synthetic:SynthConfig",
         "rp2build.sources.synthetic:run",
+        needs=("open3d", "synth"),
     ),
     "extract": Command(
         "per segment: poses, calibration, the JPEGs of the planned pairs, LiDAR points, stats",
@@ -72,6 +75,7 @@ COMMANDS: dict[str, Command] = {
         "rp2build.stages.export_mcap:ExportMcapConfig",
         "rp2build.stages.export_mcap:run",
         positional=("dataset",),
+        needs=("mcap", "mcap"),
     ),
     "verify": Command(
         "check a built dataset against the schema and the geometry identities; non-zero exit on failure",
@@ -85,16 +89,18 @@ COMMANDS: dict[str, Command] = {
         "rp2build.train.config:TrainConfig",
         "rp2build.train.trainer:run",
         "train",
+        needs=("torch", "train"),
     ),
     "eval": Command(
         "the paper's metrics of a checkpoint, --method zero or --method geometry on a split; table, JSON, Markdown",
         "rp2build.train.config:EvalConfig",
         "rp2build.train.evaluate:run",
         "eval",
+        needs=("torch", "train"),
     ),
     "preview": Command(
         "PNG panels of samples (source, warped, rebuilt target, target, gamma/height/depth) and OUT/dataset.md",
-        "rp2build.train.config:PreviewConfig",
+        "rp2build.viz.preview:PreviewConfig",
         "rp2build.viz.preview:run",
         positional=("out",),
     ),
@@ -102,6 +108,7 @@ COMMANDS: dict[str, Command] = {
         "train RPANet and GammaNet, evaluate them with the zero and geometry baselines, check the margins",
         "rp2build.train.config:CheckShardsConfig",
         "rp2build.train.check_shards:run",
+        needs=("torch", "train"),
     ),
 }
 
@@ -237,10 +244,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     name, rest = argv[0], argv[1:]
     try:
+        needs = COMMANDS[name].needs
+        if needs is not None:
+            require(*needs, what=name)
         config = config_from_argv(name, rest)
         result = _load(COMMANDS[name].run)(config)
     except Rp2Error as exc:
         print(f"rp2build {name}: error: {exc}", file=sys.stderr)
+        return 1
+    except ImportError as exc:  # an optional dependency reached only on some paths (a config option)
+        extra = extra_for_missing(exc)
+        if extra is None:
+            raise
+        print(f"rp2build {name}: error: needs {exc.name}: {install_hint(extra)} ({exc})", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"rp2build {name}: interrupted", file=sys.stderr)

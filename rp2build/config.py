@@ -1,4 +1,4 @@
-"""Typed configs of every stage, loaded from ``pipelines/*.toml`` (stdlib ``tomllib``) and the command line.
+"""Typed configs of every stage, loaded from pipeline TOML files (stdlib ``tomllib``) and the command line.
 
 One stage = one frozen dataclass here + one ``run(config)`` in ``rp2build.stages``. A pipeline file has one
 table per stage (``[extract]``, ``[fit_planes]``, ...) plus ``[sampling]``, the pair plan that ``extract`` and
@@ -12,13 +12,17 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
 from rp2build.errors import ConfigError
 
-#: The paper's settings; ``pipelines/mini.toml`` is the CI-sized one.
-DEFAULT_PIPELINE = Path(__file__).resolve().parent.parent / "pipelines" / "rp2_waymo.toml"
+#: The pipeline files shipped inside the package (``rp2build/pipelines/*.toml``, package data of the wheel; the
+#: repository's top-level ``pipelines/`` holds byte-identical copies for users of a checkout).
+PACKAGED_PIPELINES = Path(str(resources.files("rp2build").joinpath("pipelines")))
+#: The paper's settings; ``mini.toml`` beside it is the CI-sized one.
+DEFAULT_PIPELINE = PACKAGED_PIPELINES / "rp2_waymo.toml"
 
 
 def _f(default: Any, help: str, **kw: Any) -> Any:  # noqa: A002 - argparse's word
@@ -280,9 +284,31 @@ def _toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path}: {exc}") from exc
 
 
+def pipeline_path(ref: str | Path | None = None) -> Path:
+    """The pipeline file ``ref`` names: an existing file, else a packaged pipeline by name (``mini``,
+    ``rp2_waymo.toml``); ``None`` is the paper's :data:`DEFAULT_PIPELINE`.
+
+    Raises:
+        ConfigError: neither a file nor a packaged pipeline.
+    """
+    if ref is None or ref == "":
+        return DEFAULT_PIPELINE
+    path = Path(ref)
+    if path.is_file() or path.parent != Path("."):
+        return path
+    packaged = PACKAGED_PIPELINES / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
+    if packaged.is_file():
+        return packaged
+    names = sorted(p.stem for p in PACKAGED_PIPELINES.glob("*.toml"))
+    raise ConfigError(f"config file {ref}: not found (nor a packaged pipeline: {names})")
+
+
 def load_pipeline(path: str | Path | None = None) -> dict[str, Any]:
-    """The tables of a pipeline TOML file (default ``pipelines/rp2_waymo.toml``) as plain dicts."""
-    return _toml(path or DEFAULT_PIPELINE)
+    """The tables of a pipeline TOML file (default: the packaged ``rp2_waymo.toml``) as plain dicts.
+
+    ``path`` may also name a packaged pipeline (``mini``), see :func:`pipeline_path`.
+    """
+    return _toml(pipeline_path(path))
 
 
 def _convert(name: str, tp: Any, value: Any) -> Any:

@@ -33,7 +33,8 @@ class RunConfig:
     input: str = field(metadata={"help": "Waymo v2 root (<root>/<split>/<component>/<segment>.parquet)"})
     out: str = field(metadata={"help": "output folder of the build"})
     config: str = field(
-        default=str(DEFAULT_PIPELINE), metadata={"help": "pipeline TOML file (pipelines/rp2_waymo.toml: the paper)"}
+        default=str(DEFAULT_PIPELINE),
+        metadata={"help": "pipeline TOML file, or a packaged one by name (mini; rp2_waymo: the paper)"},
     )
     execution: ExecutionConfig = field(
         default_factory=ExecutionConfig,

@@ -1,7 +1,7 @@
-"""Typed configs of the bundled trainer, the evaluation, the previews and ``check-shards``.
+"""Typed configs of the bundled trainer, the evaluation and ``check-shards`` (the previews': ``rp2build.viz``).
 
 One command = one frozen dataclass here + one ``run(config)``; the CLI builds ``--field-name`` options from the
-fields (``metadata["help"]``) and fills them from a pipeline file's ``[train]`` / ``[eval]`` / ``[preview]``
+fields (``metadata["help"]``) and fills them from a pipeline file's ``[train]`` / ``[eval]``
 table when ``--config`` is given. Every config is flat (no nested tables), so option names never clash.
 """
 
@@ -99,20 +99,6 @@ class EvalConfig:
     threads: int = _f(2, "torch CPU threads")
     limit: int = _f(0, "evaluate only the first N samples of the manifest (0: all)")
     progress: bool = _f(True, "show a progress bar")
-
-
-@dataclass(frozen=True)
-class PreviewConfig:
-    """``rp2build preview``: PNG panels of samples and ``OUT/dataset.md``, the dataset card."""
-
-    out: str = _req("output folder of a built dataset")
-    sample: tuple[str, ...] = _f((), "sample ids to draw (default: --count samples of each split, evenly spaced)")
-    count: int = _f(3, "samples per split manifest drawn when no --sample is given")
-    splits: tuple[str, ...] = _f(("train", "val"), "manifests the card counts and the previews draw from")
-    densify_radius_px: float = _f(
-        6.0, "the reconstruction spreads each ground-truth gamma this far (pixels); farther pixels keep gamma = 0"
-    )
-    card: bool = _f(True, "also write OUT/dataset.md and its histograms")
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,8 @@
 """A torch ``Dataset`` over a split manifest of a built dataset: rows decoded straight from the Parquet shards.
 
-Convention: ``OUT/splits/<split>.jsonl`` lists ``{"sample_id", "shard", "row"}``; a row is found through the
-row-group index of its shard (row counts from the Parquet footer, cached per shard) and read one row group at
-a time (a small LRU of row groups), so no conversion step and no whole-shard reads. Shards are opened lazily,
-per process, so DataLoader workers each hold their own handles.
+Convention: ``OUT/splits/<split>.jsonl`` lists ``{"sample_id", "shard", "row"}`` (``rp2build.io.manifest``); rows
+come through ``rp2build.io.shard_reader.ShardReader`` (row-group index, small LRU of row groups, handles opened
+lazily per process, so DataLoader workers each hold their own).
 
 Images are resized by ``scale`` (``cv2.INTER_AREA``) to ``w = round(W s)``, ``h = round(H s)``; with
 ``sx = w / W`` the pixel centres map as ``u' = (u + 0.5) sx - 0.5`` (``GEOMETRY.md``), so ``K' = A K`` and the
@@ -13,21 +12,18 @@ cell (the nearest), with a mask; the full-resolution points stay as lists for th
 
 from __future__ import annotations
 
-import json
-import os
-from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-import pyarrow as pa
 import torch
 
 from rp2build.errors import InputError, ShapeError
-from rp2build.io.samples import decode_image, open_shard, table_rows
+from rp2build.io.manifest import read_manifest
+from rp2build.io.samples import decode_image
+from rp2build.io.shard_reader import ShardReader
 
 #: Columns the trainer and the evaluation read (``image_source`` and the QA columns are left in the shard).
 TRAIN_COLUMNS: tuple[str, ...] = (
@@ -40,103 +36,6 @@ TRAIN_COLUMNS: tuple[str, ...] = (
 LIST_KEYS: frozenset[str] = frozenset(
     {"sample_id", "segment", "scene", "points_uv", "points_gamma", "points_depth", "points_height"}
 )
-
-
-@dataclass(frozen=True)
-class ManifestEntry:
-    """One line of a split manifest: the sample and where its row lives (``shard`` relative to the dataset)."""
-
-    sample_id: str
-    shard: str
-    row: int
-
-
-def read_manifest(data_dir: str | Path, split: str) -> list[ManifestEntry]:
-    """The entries of ``<data_dir>/splits/<split>.jsonl``, in file order.
-
-    Raises:
-        InputError: the manifest is missing or a line is malformed.
-    """
-    path = Path(data_dir) / "splits" / f"{split}.jsonl"
-    if not path.is_file():
-        raise InputError(f"no manifest for split {split!r} (run 'rp2build make-splits')", path=str(path))
-    entries = []
-    with open(path, encoding="utf-8") as fh:
-        for n, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                d = json.loads(line)
-                entries.append(ManifestEntry(str(d["sample_id"]), str(d["shard"]), int(d["row"])))
-            except (ValueError, KeyError, TypeError) as exc:
-                raise InputError(f"line {n}: expected {{sample_id, shard, row}}: {exc}", path=str(path)) from exc
-    return entries
-
-
-class ShardReader:
-    """Rows of sample shards by ``(shard, row)``, one row group in memory per cached entry.
-
-    Convention: row ``r`` of a shard is row ``r - start[g]`` of row group ``g`` with ``start`` the cumulative row
-    counts of the footer. Handles are per process (a forked DataLoader worker opens its own).
-
-    Args:
-        root: dataset folder the manifest's shard paths are relative to.
-        columns: columns to read.
-        cached_row_groups: how many decoded row groups to keep (LRU).
-    """
-
-    def __init__(self, root: str | Path, columns: Sequence[str], cached_row_groups: int = 2):
-        self.root = Path(root)
-        self.columns = list(columns)
-        self.cached_row_groups = max(1, int(cached_row_groups))
-        self._pid = -1
-        self._files: dict[str, Any] = {}
-        self._starts: dict[str, np.ndarray] = {}
-        self._groups: OrderedDict[tuple[str, int], pa.Table] = OrderedDict()
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state.update(_pid=-1, _files={}, _groups=OrderedDict())  # the index travels, the handles do not
-        return state
-
-    def _file(self, shard: str) -> Any:
-        if self._pid != os.getpid():
-            self._pid, self._files, self._groups = os.getpid(), {}, OrderedDict()
-        pf = self._files.get(shard)
-        if pf is None:
-            path = self.root / shard
-            try:
-                pf = open_shard(path)
-            except (OSError, pa.ArrowException) as exc:
-                raise InputError(f"cannot open shard: {exc}", path=str(path)) from exc
-            self._files[shard] = pf
-            if shard not in self._starts:
-                counts = [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
-                self._starts[shard] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        return pf
-
-    def locate(self, shard: str, row: int) -> tuple[int, int]:
-        """``(row_group, row_in_group)`` of a row of a shard (from the cached row-group index)."""
-        self._file(shard)
-        starts = self._starts[shard]
-        if not 0 <= row < starts[-1]:
-            raise InputError(f"row {row} out of range (the shard has {starts[-1]} rows)", path=str(self.root / shard))
-        group = int(np.searchsorted(starts, row, side="right") - 1)
-        return group, int(row - starts[group])
-
-    def row(self, shard: str, row: int) -> dict[str, Any]:
-        """One row as a dict (lists as numpy arrays, fixed-size lists as flat float64 arrays, images as bytes)."""
-        group, offset = self.locate(shard, row)
-        key = (shard, group)
-        table = self._groups.get(key)
-        if table is None:
-            table = self._file(shard).read_row_group(group, columns=self.columns)
-            self._groups[key] = table
-            while len(self._groups) > self.cached_row_groups:
-                self._groups.popitem(last=False)
-        else:
-            self._groups.move_to_end(key)
-        return next(table_rows(table.slice(offset, 1)))
 
 
 def scale_matrix(width: int, height: int, new_width: int, new_height: int) -> np.ndarray:

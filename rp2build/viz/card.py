@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 
 from rp2build.io.atomic import write_bytes
+from rp2build.io.manifest import manifest_path, read_manifest
 from rp2build.io.samples import iter_row_groups
-from rp2build.train.dataset import read_manifest
+from rp2build.scenes import SCENES
 
-SCENES = ("city", "suburb", "highway", "night")
 #: name -> (column, lo, hi, bins, unit) of the histograms.
 HISTOGRAMS = {
     "height": ("gt_height_m", -0.5, 4.0, 90, "m"),
@@ -110,7 +110,7 @@ def gather_statistics(out: Path, splits: tuple[str, ...]) -> dict[str, Any]:
     summary: dict[str, dict[str, Any]] = {}
     columns = ["sample_id", *(c for c, *_ in HISTOGRAMS.values()), "road_error_unwarped", "road_error_warped"]
     for split in splits:
-        if not (out / "splits" / f"{split}.jsonl").is_file():
+        if not manifest_path(out, split).is_file():
             continue
         entries = read_manifest(out, split)
         wanted: dict[str, set[int]] = {}

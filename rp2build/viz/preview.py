@@ -24,9 +24,10 @@ from scipy import ndimage
 from rp2build.errors import StageError
 from rp2build.geometry import parallax
 from rp2build.io.atomic import write_bytes
+from rp2build.io.manifest import manifest_path, read_manifest
 from rp2build.io.samples import decode_image
-from rp2build.train.config import PreviewConfig
-from rp2build.train.dataset import ShardReader, read_manifest
+from rp2build.io.shard_reader import ShardReader
+from rp2build.viz.config import PreviewConfig
 
 #: Colour ranges of the point overlays (fixed, so panels compare): (min, max, unit).
 RANGES = {"gamma": (0.0, 0.3, ""), "height": (0.0, 3.0, " m"), "depth": (0.0, 60.0, " m")}
@@ -156,7 +157,7 @@ def chosen_samples(config: PreviewConfig) -> list[tuple[str, str, int]]:
     out = Path(config.out)
     entries = {}
     for split in config.splits:
-        if (out / "splits" / f"{split}.jsonl").is_file():
+        if manifest_path(out, split).is_file():
             entries[split] = read_manifest(out, split)
     if config.sample:
         by_id = {e.sample_id: e for es in entries.values() for e in es}

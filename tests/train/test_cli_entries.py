@@ -4,7 +4,8 @@ patching them in, so this file documents them)."""
 import pytest
 
 from rp2build import cli
-from rp2build.train.config import CheckShardsConfig, EvalConfig, PreviewConfig, TrainConfig
+from rp2build.train.config import CheckShardsConfig, EvalConfig, TrainConfig
+from rp2build.viz.config import PreviewConfig
 
 ENTRIES = {
     "train": cli.Command(
@@ -21,7 +22,7 @@ ENTRIES = {
     ),
     "preview": cli.Command(
         "PNG panels of samples (source, warped, rebuilt target, target, gamma/height/depth) and OUT/dataset.md",
-        "rp2build.train.config:PreviewConfig",
+        "rp2build.viz.preview:PreviewConfig",
         "rp2build.viz.preview:run",
         positional=("out",),
     ),

@@ -7,12 +7,12 @@ import torch
 
 from rp2build.errors import InputError, ShapeError
 from rp2build.geometry import camera, parallax
+from rp2build.io.manifest import read_manifest
+from rp2build.io.shard_reader import ShardReader
 from rp2build.train.dataset import (
     ParallaxDataset,
-    ShardReader,
     collate,
     dense_ground_truth,
-    read_manifest,
     reduced_size,
     scale_matrix,
 )

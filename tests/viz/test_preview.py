@@ -4,9 +4,10 @@ import pytest
 
 from rp2build.errors import StageError
 from rp2build.io.samples import decode_image
-from rp2build.train.config import PreviewConfig
-from rp2build.train.dataset import ShardReader, read_manifest
+from rp2build.io.manifest import read_manifest
+from rp2build.io.shard_reader import ShardReader
 from rp2build.viz import preview
+from rp2build.viz.config import PreviewConfig
 
 
 def test_densify_spreads_the_nearest_point_within_the_radius():

@@ -1,0 +1,61 @@
+"""Split manifests of a built dataset: their names, where they live, one line's format, reading them back.
+
+Convention: ``OUT/splits/<name>.jsonl`` holds one JSON object a line, ``{"row": <int>, "sample_id": ...,
+"shard": <path relative to OUT>}`` (keys sorted). Names: ``train`` / ``val`` / ``test`` from the Waymo split
+folders ``training`` / ``validation`` / ``testing`` (:data:`MANIFEST_OF_SPLIT`), and ``<name>_<scene>`` for each
+scene of ``rp2build.scenes.SCENES``. Written by ``rp2build make-splits``; read by the trainer, the previews and
+``verify``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from rp2build.errors import InputError
+
+#: Folder of the manifests inside a dataset.
+SPLITS_DIR = "splits"
+#: Manifest name of each Waymo split folder.
+MANIFEST_OF_SPLIT: dict[str, str] = {"training": "train", "validation": "val", "testing": "test"}
+
+
+@dataclass(frozen=True)
+class ManifestEntry:
+    """One line of a split manifest: the sample and where its row lives (``shard`` relative to the dataset)."""
+
+    sample_id: str
+    shard: str
+    row: int
+
+    def to_line(self) -> str:
+        """The entry as one manifest line (JSON, keys sorted, no newline)."""
+        return json.dumps({"sample_id": self.sample_id, "shard": self.shard, "row": self.row}, sort_keys=True)
+
+
+def manifest_path(data_dir: str | Path, name: str) -> Path:
+    """``<data_dir>/splits/<name>.jsonl``."""
+    return Path(data_dir) / SPLITS_DIR / f"{name}.jsonl"
+
+
+def read_manifest(data_dir: str | Path, split: str) -> list[ManifestEntry]:
+    """The entries of ``<data_dir>/splits/<split>.jsonl``, in file order.
+
+    Raises:
+        InputError: the manifest is missing or a line is malformed.
+    """
+    path = manifest_path(data_dir, split)
+    if not path.is_file():
+        raise InputError(f"no manifest for split {split!r} (run 'rp2build make-splits')", path=str(path))
+    entries = []
+    with open(path, encoding="utf-8") as fh:
+        for n, line in enumerate(fh, 1):
+            if not line.strip():
+                continue
+            try:
+                d = json.loads(line)
+                entries.append(ManifestEntry(str(d["sample_id"]), str(d["shard"]), int(d["row"])))
+            except (ValueError, KeyError, TypeError) as exc:
+                raise InputError(f"line {n}: expected {{sample_id, shard, row}}: {exc}", path=str(path)) from exc
+    return entries
