@@ -166,6 +166,7 @@ def _build_parser(name: str, cmd: Command) -> tuple[argparse.ArgumentParser, typ
         help_text = f.metadata.get("help", "")
         if f.default is not dataclasses.MISSING:
             help_text += f" (default: {f.default!r})"
+        help_text = help_text.replace("%", "%%")  # argparse formats help strings with %
         kwargs = _argparse_kwargs(tp)
         if leaf in cmd.positional:
             parser.add_argument(leaf, help=help_text, **{k: v for k, v in kwargs.items() if k != "action"})

@@ -43,6 +43,7 @@ from tqdm.auto import tqdm
 
 from rp2build.config import ExecutionConfig
 from rp2build.errors import Rp2Error, StageError
+from rp2build.extras import require
 from rp2build.io.atomic import write_json
 
 #: Fault injection for tests: ``<stage>:<segment>[:<delay_s>]`` makes the process that runs that segment of
@@ -314,6 +315,7 @@ def _dask_client(execution: ExecutionConfig) -> Any:
     if _DASK is not None and _DASK[0] == key:
         return _DASK[1]
     _close_dask()
+    require("dask.distributed", "dask", what="--executor dask")
     import dask
     from dask.distributed import Client, LocalCluster
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from rp2build.errors import InputError
+from rp2build.extras import require
 from rp2build.sources.waymo_schema import CAMERA_IMAGE, SPLITS
 
 
@@ -45,6 +46,8 @@ def open_dataset(input: str, mcap: Any = None) -> Any:  # noqa: A002
         if folder.is_dir() and any((folder / s / CAMERA_IMAGE).is_dir() for s in SPLITS):
             raise InputError("the folder holds both .mcap recordings and Waymo v2 component folders; "
                              "point --input at one of them", path=input)  # fmt: skip
+        for module in ("mcap", "mcap_protobuf", "mcap_ros2"):
+            require(module, "mcap", what="reading MCAP recordings")
         from rp2build.sources.mcap import McapDataset
 
         return McapDataset(input, mcap)
