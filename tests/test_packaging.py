@@ -106,8 +106,8 @@ def test_wheel_runs_a_build_from_outside_the_repository(wheel_venv, tmp_path):
     exe = venv / "bin" / "rp2build"
     work = tmp_path / "work"
     work.mkdir()
-    where = _run([venv / "bin" / "python", "-c", "import rp2build, schemas; print(rp2build.__file__, schemas.__file__)"],
-                 env=_env(), cwd=work).stdout  # fmt: skip
+    code = "import rp2build, schemas; print(rp2build.__file__, schemas.__file__)"
+    where = _run([venv / "bin" / "python", "-c", code], env=_env(), cwd=work).stdout
     assert all(Path(p).is_relative_to(venv) for p in where.split()), where
 
     # The full install writes a tiny synthetic root (open3d from the test environment).
