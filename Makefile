@@ -3,6 +3,9 @@ SHELL := /bin/bash
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
+# The extras `make dataset` (synth), `make test` (all of them: the tests cover every optional path) and the other
+# targets use; one venv, installed once (again when pyproject.toml changes).
+EXTRAS := dev,train,synth,mcap,dask
 STAMP := $(VENV)/.rp2build-installed
 MINI := build/mini
 MINI_INPUT := $(MINI)/waymo_v2
@@ -21,7 +24,7 @@ help:
 
 setup: $(STAMP)
 
-# open3d needs Debian's libusb-1.0-0 at import time.
+# open3d (the `synth` extra) needs Debian's libusb-1.0-0 at import time; a core install does not.
 libusb:
 	@if ! /sbin/ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
 	  if [ "$$(id -u)" = 0 ]; then \
@@ -33,9 +36,9 @@ libusb:
 	fi
 
 $(STAMP): pyproject.toml
-	@$(MAKE) --no-print-directory libusb
+	$(if $(findstring synth,$(EXTRAS)),@$(MAKE) --no-print-directory libusb)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --disable-pip-version-check -e '.[dev,train]'
+	$(BIN)/python -m pip install -q --disable-pip-version-check -e '.[$(EXTRAS)]'
 	@touch $(STAMP)
 
 $(MINI_INPUT)/_DONE.json: $(STAMP) $(wildcard rp2build/sources/synthetic/*.py)

@@ -257,7 +257,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         extra = extra_for_missing(exc)
         if extra is None:
             raise
-        print(f"rp2build {name}: error: needs {exc.name}: {install_hint(extra)} ({exc})", file=sys.stderr)
+        print(f"rp2build {name}: error: {name} needs {exc.name}: {install_hint(extra)} ({exc})", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"rp2build {name}: interrupted", file=sys.stderr)
