@@ -9,15 +9,25 @@ normalised coordinates, before ``K``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from rp2build.errors import ShapeError
 from rp2build.geometry.checks import as_array, as_camera_matrix
 
-if TYPE_CHECKING:  # typing only: the geometry core imports nothing above it at run time
-    from rp2build.sources.records import CameraCalibration
+
+class WaymoIntrinsicFields(Protocol):
+    """What :meth:`Intrinsics.from_calibration` reads: a camera calibration's intrinsic fields (Waymo edge
+    convention), e.g. a ``CameraCalibration`` record of a reader; the geometry core does not import the readers."""
+
+    f_u_px: float
+    f_v_px: float
+    c_u_px: float
+    c_v_px: float
+    distortion: np.ndarray
+    width_px: int
+    height_px: int
 
 #: Iterations of the undistortion solver: fixed-point warm start, then Newton.
 _FIXED_POINT_ITERATIONS = 4
@@ -96,8 +106,8 @@ class Intrinsics:
         return cls(K=K, width_px=width, height_px=height, distortion=distortion)
 
     @classmethod
-    def from_calibration(cls, cal: CameraCalibration) -> Intrinsics:
-        """Intrinsics from a :class:`rp2build.sources.records.CameraCalibration` (any object with its fields)."""
+    def from_calibration(cls, cal: WaymoIntrinsicFields) -> Intrinsics:
+        """Intrinsics from a camera calibration record (any object with the fields of :class:`WaymoIntrinsicFields`)."""
         return cls.from_waymo(
             cal.f_u_px, cal.f_v_px, cal.c_u_px, cal.c_v_px, cal.distortion, cal.width_px, cal.height_px
         )
