@@ -20,7 +20,6 @@ Convention (which points, which averages):
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -349,8 +348,3 @@ def run(config: EvalConfig) -> int:
     out_dir = Path(config.out_dir) if config.out_dir else Path(config.data) / "eval" / config.split
     print(f"wrote {out_dir / (report['name'] + '.json')} and .md")
     return 0
-
-
-def load_report(path: str | Path) -> dict[str, Any]:
-    with open(path, encoding="utf-8") as fh:
-        return json.load(fh)
