@@ -29,10 +29,6 @@ class ManifestEntry:
     shard: str
     row: int
 
-    def to_line(self) -> str:
-        """The entry as one manifest line (JSON, keys sorted, no newline)."""
-        return json.dumps({"sample_id": self.sample_id, "shard": self.shard, "row": self.row}, sort_keys=True)
-
 
 def manifest_path(data_dir: str | Path, name: str) -> Path:
     """``<data_dir>/splits/<name>.jsonl``."""

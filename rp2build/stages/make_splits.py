@@ -11,6 +11,7 @@ sample shards for the rows, every stage's markers, ``_CONFIG.json`` and ``_faile
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,7 @@ from rp2build import __version__
 from rp2build.config import MakeSplitsConfig, config_as_dict
 from rp2build.errors import StageError
 from rp2build.io.atomic import MARKER, read_json, write_bytes, write_json
-from rp2build.io.manifest import MANIFEST_OF_SPLIT, ManifestEntry, manifest_path
+from rp2build.io.manifest import MANIFEST_OF_SPLIT
 from rp2build.scenes import SCENES, SegmentFeatures, classify_scene
 
 STAGES = ("extract", "fit_planes", "build_samples")
@@ -100,14 +101,14 @@ def run(config: MakeSplitsConfig) -> int:
                         f"{rel} row {row}: scene {scene!r} but the scene rules give {expected!r}; "
                         "rebuild the samples with the same [scenes] table"
                     )
-                line = ManifestEntry(sid, rel, row).to_line()
+                line = json.dumps({"sample_id": sid, "shard": rel, "row": row}, sort_keys=True)
                 manifests[name].append(line)
                 manifests[f"{name}_{scene}"].append(line)
                 sample_counts.setdefault(name, Counter())[scene] += 1
                 segments[seg]["samples"] = segments[seg].get("samples", 0) + 1
 
     for name, lines in manifests.items():
-        write_bytes(manifest_path(out, name), "".join(line + "\n" for line in lines).encode())
+        write_bytes(out / "splits" / f"{name}.jsonl", "".join(line + "\n" for line in lines).encode())
 
     skipped: Counter = Counter()
     per_segment: dict[tuple[str, str], Counter] = {}

@@ -1,3 +1,5 @@
+import json
+
 import pytest
 
 from rp2build.errors import InputError
@@ -8,10 +10,10 @@ def test_lines_read_back_in_file_order(tmp_path):
     entries = [ManifestEntry("seg/1/200", "samples/training/seg.parquet", 3), ManifestEntry("seg/1/100", "x", 0)]
     path = manifest_path(tmp_path, MANIFEST_OF_SPLIT["training"])
     path.parent.mkdir()
-    path.write_text("".join(e.to_line() + "\n" for e in entries) + "\n")
+    lines = [json.dumps({"sample_id": e.sample_id, "shard": e.shard, "row": e.row}, sort_keys=True) for e in entries]
+    path.write_text("".join(line + "\n" for line in lines) + "\n")
     assert path == tmp_path / "splits" / "train.jsonl"
     assert read_manifest(tmp_path, "train") == entries
-    assert entries[0].to_line() == '{"row": 3, "sample_id": "seg/1/200", "shard": "samples/training/seg.parquet"}'
 
 
 def test_missing_manifest_and_bad_line_name_the_file(tmp_path):
