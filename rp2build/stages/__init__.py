@@ -2,5 +2,5 @@
 
 Data flows one way: ``extract`` (Waymo v2 -> compact per-segment intermediates) -> ``fit_planes`` (road plane
 per frame) -> ``build_samples`` (the sample shards) -> ``make_splits`` (manifests, ``dataset.json``). No stage
-imports another; they meet only through the files of ``.dev/STAGES.md`` under ``OUT/<stage>/<split>/<segment>/``.
+imports another; they meet only through the files of ``docs/stages.md`` under ``OUT/<stage>/<split>/<segment>/``.
 """

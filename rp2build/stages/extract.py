@@ -1,4 +1,4 @@
-"""``rp2build extract``: per segment, the compact intermediates the later stages need (``.dev/STAGES.md``).
+"""``rp2build extract``: per segment, the compact intermediates the later stages need (``docs/stages.md``).
 
 For each segment of the configured splits (one unit of work, ``OUT/extract/<split>/<segment>/``):
 

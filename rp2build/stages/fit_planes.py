@@ -1,6 +1,6 @@
 """``rp2build fit-planes``: the road plane in ``world`` of every frame whose LiDAR ``extract`` kept.
 
-Per frame of ``OUT/extract/<split>/<segment>/lidar.parquet`` (``.dev/STAGES.md``):
+Per frame of ``OUT/extract/<split>/<segment>/lidar.parquet`` (``docs/stages.md``):
 
 1. candidates, in the frame's ``vehicle`` frame: points inside the region ahead of the frame's reference
    camera (``ahead_m`` along the camera's horizontal forward axis, ``± lateral_m`` across it), and

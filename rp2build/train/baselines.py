@@ -4,7 +4,7 @@
 the residual flow (:func:`rp2build.geometry.parallax.gamma_from_flow`), at the full stored resolution.
 
 Convention: ``cv2.DISOpticalFlow.calc(I0, I1)`` returns ``flow`` with ``I0(p) ~ I1(p + flow(p))``; with
-``I0 = I_t`` and ``I1 = I_s^w`` that is the residual flow of ``GEOMETRY.md``: ``p_w = p_t + u``.
+``I0 = I_t`` and ``I1 = I_s^w`` that is the residual flow of ``docs/geometry.md``: ``p_w = p_t + u``.
 """
 
 from __future__ import annotations

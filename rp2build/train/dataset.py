@@ -5,7 +5,7 @@ come through ``rp2build.io.shard_reader.ShardReader`` (row-group index, small LR
 lazily per process, so DataLoader workers each hold their own).
 
 Images are resized by ``scale`` (``cv2.INTER_AREA``) to ``w = round(W s)``, ``h = round(H s)``; with
-``sx = w / W`` the pixel centres map as ``u' = (u + 0.5) sx - 0.5`` (``GEOMETRY.md``), so ``K' = A K`` and the
+``sx = w / W`` the pixel centres map as ``u' = (u + 0.5) sx - 0.5`` (``docs/geometry.md``), so ``K' = A K`` and the
 homography becomes ``A H A^-1``. The sparse ground truth goes to dense maps at the reduced size, one point per
 cell (the nearest), with a mask; the full-resolution points stay as lists for the evaluation.
 """

@@ -2,7 +2,7 @@
 
 At the sparse ground-truth points of the stored resolution, gamma is predicted (a checkpoint's map sampled
 bilinearly at the points, or a baseline of :mod:`rp2build.train.baselines`), then depth and height come from
-gamma with the stored plane: ``Z = d_t / (gamma + n_t . K^-1 p~)``, ``h = gamma Z`` (``GEOMETRY.md``).
+gamma with the stored plane: ``Z = d_t / (gamma + n_t . K^-1 p~)``, ``h = gamma Z`` (``docs/geometry.md``).
 
 Convention (which points, which averages):
 

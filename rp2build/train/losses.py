@@ -2,7 +2,7 @@
 
 Convention: images are (B, 3, H, W) float in [0, 1]; gamma is (B, 1, H, W) at the same (reduced) size; ``K`` is
 the camera matrix of those images. The photometric reconstruction samples ``I_s^w`` at ``p_w = p_t + u_res(gamma)``
-(``GEOMETRY.md``, ``t = K_t T``, ``d_s`` the source camera height) with ``grid_sample(align_corners=True)`` on
+(``docs/geometry.md``, ``t = K_t T``, ``d_s`` the source camera height) with ``grid_sample(align_corners=True)`` on
 pixel-centre coordinates, and compares it with ``I_t``. A target pixel counts where ``p_w`` falls inside the
 image and its source point ``H^-1 p_w`` inside the source image (elsewhere ``I_s^w`` is the warp's black border).
 """

@@ -15,7 +15,7 @@ network predicts gamma = 0 (the road everywhere: the homography alone). Both ima
 target's per-channel mean and standard deviation before the encoder (:func:`_normalise`).
 
 Query side: the paper takes Q from the source features. Here Q comes from the target, so that the attended
-output lives on the target pixel grid, where gamma and ``u_res`` are defined (``GEOMETRY.md``); the match of
+output lives on the target pixel grid, where gamma and ``u_res`` are defined (``docs/geometry.md``); the match of
 target pixel ``p_t`` sits at ``p_t + u_res`` in ``I_s^w``, within the field.
 """
 

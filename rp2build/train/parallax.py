@@ -1,6 +1,6 @@
 """Torch mirrors of :mod:`rp2build.geometry.parallax` for the losses and the evaluation (differentiable, batched).
 
-Convention: the formulas, frames and signs of ``GEOMETRY.md``, exactly as the numpy originals (tests compare
+Convention: the formulas, frames and signs of ``docs/geometry.md``, exactly as the numpy originals (tests compare
 them): ``X_t = R X_s + T`` (``target_from_source``), the plane ``n . X = d`` in each ``optical`` camera, pixels
 with the centre of the top-left pixel at (0, 0). Every function takes a leading batch axis ``B`` on the camera
 quantities (``K`` (B, 3, 3), ``T`` (B, 3), ``d`` (B,)) and any number of point axes ``*S`` on the pixel

@@ -9,7 +9,7 @@ Panel (stored resolution, two rows of four tiles):
 The ground truth is sparse; for ``I_t'`` each point's gamma is spread to the pixels within
 ``densify_radius_px`` of it (nearest point), and farther pixels keep gamma = 0 (``I_t' = I_s^w`` there).
 
-Convention: pixel centres at integers; ``cv2.remap`` samples at ``p_w = p_t + u_res`` (``GEOMETRY.md``).
+Convention: pixel centres at integers; ``cv2.remap`` samples at ``p_w = p_t + u_res`` (``docs/geometry.md``).
 """
 
 from __future__ import annotations
