@@ -1,10 +1,9 @@
 """The repository's own documentation: links stay inside the repository and resolve; the sample page names every
 column of the schemas."""
 
+import importlib
 import re
 from pathlib import Path
-
-import schemas
 
 REPO = Path(__file__).resolve().parent.parent
 PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
@@ -32,6 +31,10 @@ def test_no_page_points_outside_the_checkout():
 def test_the_sample_page_names_every_column():
     text = (REPO / "docs" / "samples.md").read_text(encoding="utf-8")
     named = set(re.findall(r"`([a-z_0-9]+)`", text))
+    try:
+        schemas = importlib.import_module("rp2build.schemas")
+    except ImportError:  # the schema package still at the top level
+        schemas = importlib.import_module("schemas")
     columns = set()
     for name in dir(schemas):
         value = getattr(schemas, name)

@@ -42,8 +42,9 @@ def wheel_venv(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("wheel")
     src = tmp / "src"
     ignore = shutil.ignore_patterns("__pycache__", "*.egg-info", "build", ".*")
-    for name in ("rp2build", "schemas", "pipelines"):
-        shutil.copytree(REPO / name, src / name, ignore=ignore)
+    for name in ("rp2build", "schemas", "pipelines"):  # schemas/: the top-level package, or its JSON renderings
+        if (REPO / name).is_dir():
+            shutil.copytree(REPO / name, src / name, ignore=ignore)
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(REPO / name, src / name)
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check"]
@@ -86,7 +87,7 @@ def test_wheel_metadata_core_and_extras(wheel_venv):
         text = zf.read(meta).decode()
         for p in PACKAGED_PIPELINES.glob("*.toml"):
             assert zf.read(f"rp2build/pipelines/{p.name}") == p.read_bytes()
-    assert "schemas/sample_v1.json" in names
+    assert any(n.endswith("schemas/sample_v1.json") for n in names)
     reqs = re.findall(r"^Requires-Dist: (.+)$", text, re.M)
     core = {re.split(r"[ ;<>=!\[]", r)[0].lower() for r in reqs if "extra ==" not in r}
     assert core == CORE
@@ -106,7 +107,7 @@ def test_wheel_runs_a_build_from_outside_the_repository(wheel_venv, tmp_path):
     exe = venv / "bin" / "rp2build"
     work = tmp_path / "work"
     work.mkdir()
-    code = "import rp2build, schemas; print(rp2build.__file__, schemas.__file__)"
+    code = "import rp2build, rp2build.config; print(rp2build.__file__, rp2build.config.DEFAULT_PIPELINE)"
     where = _run([venv / "bin" / "python", "-c", code], env=_env(), cwd=work).stdout
     assert all(Path(p).is_relative_to(venv) for p in where.split()), where
 
