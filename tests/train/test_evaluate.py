@@ -6,10 +6,10 @@ import pytest
 
 from rp2build.errors import ConfigError
 from rp2build.geometry import parallax
+from rp2build.io.manifest import read_manifest
 from rp2build.io.samples import iter_sample_rows
 from rp2build.train import baselines, evaluate, trainer
 from rp2build.train.config import EvalConfig, TrainConfig
-from rp2build.io.manifest import read_manifest
 
 
 def test_predicted_depth_height_follows_the_plane_and_clips():

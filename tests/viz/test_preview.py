@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from rp2build.errors import StageError
-from rp2build.io.samples import decode_image
 from rp2build.io.manifest import read_manifest
+from rp2build.io.samples import decode_image
 from rp2build.io.shard_reader import ShardReader
 from rp2build.viz import preview
 from rp2build.viz.config import PreviewConfig
