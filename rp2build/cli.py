@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 from rp2build import __version__
 from rp2build.errors import ConfigError, Rp2Error
-from rp2build.extras import extra_for_missing, install_hint, require
+from rp2build.extras import MissingExtraError, extra_for_missing, install_hint, require
 
 
 @dataclass(frozen=True)
@@ -114,8 +114,16 @@ COMMANDS: dict[str, Command] = {
 
 
 def _load(ref: str) -> Any:
+    """The object ``module:name``; a module that cannot import an extra's dependency raises the one-line hint."""
     module, _, name = ref.partition(":")
-    return getattr(importlib.import_module(module), name)
+    try:
+        loaded = importlib.import_module(module)
+    except ImportError as exc:
+        extra = extra_for_missing(exc)
+        if extra is None:
+            raise
+        raise MissingExtraError(f"{module} needs {exc.name}: {install_hint(extra)} ({exc})") from exc
+    return getattr(loaded, name)
 
 
 def _flat_fields(cls: type) -> list[tuple[tuple[str, ...], dataclasses.Field, Any]]:
@@ -166,7 +174,7 @@ def _build_parser(name: str, cmd: Command) -> tuple[argparse.ArgumentParser, typ
         help_text = f.metadata.get("help", "")
         if f.default is not dataclasses.MISSING:
             help_text += f" (default: {f.default!r})"
-        help_text = help_text.replace("%", "%%")  # argparse formats help strings with %
+        help_text = help_text.replace("%", "%%")  # argparse formats help with %: "grade, %" is text
         kwargs = _argparse_kwargs(tp)
         if leaf in cmd.positional:
             parser.add_argument(leaf, help=help_text, **{k: v for k, v in kwargs.items() if k != "action"})
@@ -252,12 +260,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = _load(COMMANDS[name].run)(config)
     except Rp2Error as exc:
         print(f"rp2build {name}: error: {exc}", file=sys.stderr)
-        return 1
-    except ImportError as exc:  # an optional dependency reached only on some paths (a config option)
-        extra = extra_for_missing(exc)
-        if extra is None:
-            raise
-        print(f"rp2build {name}: error: {name} needs {exc.name}: {install_hint(extra)} ({exc})", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"rp2build {name}: interrupted", file=sys.stderr)

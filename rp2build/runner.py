@@ -463,6 +463,7 @@ def _run_in_pool(stage, stage_dir, tasks, fn, execution: ExecutionConfig, bar) -
 def _run_on_dask(stage, stage_dir, tasks, fn, execution: ExecutionConfig, bar) -> list[TaskResult]:
     import functools
 
+    require("dask.distributed", "dask", what="--executor dask")
     from dask.distributed import as_completed
 
     client = _dask_client(execution)

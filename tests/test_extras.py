@@ -28,3 +28,15 @@ def test_cli_says_in_one_line_which_extra_to_install(monkeypatch, capsys):
     assert cli.main(["check-shards", "--data", "nowhere"]) == 1
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and "pip install 'rp2build[train]'" in lines[0]
+
+
+def test_a_module_that_needs_an_extra_gives_the_same_line(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "torch", None)
+    for name in [m for m in sys.modules if m.startswith("rp2build.train.") and m != "rp2build.train.config"]:
+        monkeypatch.delitem(sys.modules, name)  # imported afresh, so that their `import torch` runs
+    cmd = cli.Command("eval without an up-front check", "rp2build.train.config:EvalConfig",
+                      "rp2build.train.evaluate:run", "eval")  # fmt: skip
+    monkeypatch.setitem(cli.COMMANDS, "eval-nocheck", cmd)
+    assert cli.main(["eval-nocheck", "--data", "nowhere"]) == 1
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "needs torch: pip install 'rp2build[train]'" in lines[0], lines

@@ -72,15 +72,19 @@ class ShardReader:
         return group, int(row - starts[group])
 
     def row(self, shard: str, row: int) -> dict[str, Any]:
-        """One row as a dict (lists as numpy arrays, fixed-size lists as flat float64 arrays, images as bytes)."""
+        """One row as a dict (lists as numpy arrays, fixed-size lists as flat float64 arrays, images as bytes);
+        a wanted column the shard does not have (an optional or later-version column) comes back as None."""
         group, offset = self.locate(shard, row)
         key = (shard, group)
         table = self._groups.get(key)
         if table is None:
-            table = self._file(shard).read_row_group(group, columns=self.columns)
+            pf = self._file(shard)
+            names = set(pf.schema_arrow.names)
+            table = pf.read_row_group(group, columns=[c for c in self.columns if c in names])
             self._groups[key] = table
             while len(self._groups) > self.cached_row_groups:
                 self._groups.popitem(last=False)
         else:
             self._groups.move_to_end(key)
-        return next(table_rows(table.slice(offset, 1)))
+        row = next(table_rows(table.slice(offset, 1)))
+        return {**dict.fromkeys(self.columns), **row}
