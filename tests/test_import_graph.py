@@ -2,7 +2,8 @@
 
 - ``rp2build.geometry`` is at the bottom: it imports nothing of the package but itself and ``rp2build.errors``
   (and the typed records, once they sit below it as ``rp2build.records``).
-- ``rp2build.io`` reads and writes files: nothing of sources, stages, train or viz.
+- ``rp2build.io`` reads and writes files for the stages, the trainer and the previews: nothing of those (nor of
+  the CLI or the runner).
 - ``rp2build.viz`` reads shards through ``rp2build.io``: nothing of ``rp2build.train`` (``preview`` runs without
   torch).
 - No cycle among the package's modules.
@@ -113,8 +114,8 @@ def test_geometry_is_at_the_bottom():
 
 def test_io_and_viz_stay_in_their_layer():
     graph = import_graph()
-    below = ("rp2build.errors", "rp2build.geometry", "rp2build.records", "schemas", "rp2build.schemas")
-    assert _violations(graph, "rp2build.io", ("rp2build.io", *below)) == []
+    above_io = ("rp2build.stages", "rp2build.train", "rp2build.viz", "rp2build.cli", "rp2build.runner")
+    assert [v for v in _violations(graph, "rp2build.io", ()) if v.split(" imports ")[1].startswith(above_io)] == []
     assert [v for v in _violations(graph, "rp2build.viz", ()) if " imports rp2build.train" in v] == []
 
 

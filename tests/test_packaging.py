@@ -25,7 +25,8 @@ def test_top_level_pipelines_are_the_packaged_ones():
     top = {p.name: p.read_bytes() for p in sorted((REPO / "pipelines").glob("*.toml"))}
     assert set(packaged) == {"mini.toml", "rp2_waymo.toml"}
     differ = sorted(n for n in packaged.keys() | top.keys() if packaged.get(n) != top.get(n))
-    assert not differ, f"pipelines/{differ} differ from rp2build/pipelines/: edit both (the wheel ships the latter)"
+    assert not differ, (f"pipelines/{differ} differ from rp2build/pipelines/ (the wheel ships the latter): make them "
+                        "equal, e.g. cp pipelines/*.toml rp2build/pipelines/")
 
 
 def _run(args, *, env, cwd, ok=True):
