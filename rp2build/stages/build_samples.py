@@ -27,7 +27,6 @@ import functools
 import math
 import shutil
 from collections import Counter
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -850,13 +849,6 @@ def tasks_of(config: BuildSamplesConfig) -> list[SegmentTask]:
         if missing:
             raise StageError(f"--segments: {', '.join(missing)} not extracted under {root}")
     return tasks
-
-
-def iter_done_units(out: str | Path) -> Iterator[tuple[str, str, dict[str, Any]]]:
-    """``(split, segment, marker info)`` of every completed unit of this stage."""
-    root = stage_dir(out)
-    for marker in sorted(root.glob("*/*/_DONE.json")):
-        yield marker.parent.parent.name, marker.parent.name, read_json(marker)
 
 
 def run(config: BuildSamplesConfig) -> int:
