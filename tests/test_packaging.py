@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from rp2build.config import PACKAGED_PIPELINES
+from rp2build.config import DEFAULT_PIPELINE, PACKAGED_PIPELINES, pipeline_path
+from rp2build.errors import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
 #: Modules of the extras, stubbed out to stand for a core-only install (``pip install rp2build``).
@@ -27,6 +28,17 @@ def test_top_level_pipelines_are_the_packaged_ones():
     differ = sorted(n for n in packaged.keys() | top.keys() if packaged.get(n) != top.get(n))
     assert not differ, (f"pipelines/{differ} differ from rp2build/pipelines/ (the wheel ships the latter): make them "
                         "equal, e.g. cp pipelines/*.toml rp2build/pipelines/")
+
+
+def test_pipeline_by_path_or_packaged_name(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # outside the repository: relative names cannot be repository files
+    assert pipeline_path(None) == DEFAULT_PIPELINE == PACKAGED_PIPELINES / "rp2_waymo.toml"
+    assert pipeline_path("mini") == pipeline_path("mini.toml") == PACKAGED_PIPELINES / "mini.toml"
+    (tmp_path / "mini.toml").write_text("[sampling]\n")
+    assert pipeline_path("mini.toml") == Path("mini.toml")  # a file of that name wins
+    assert pipeline_path("conf/nowhere.toml") == Path("conf/nowhere.toml")  # a path is never a packaged name
+    with pytest.raises(ConfigError, match=r"nope: not found \(nor a packaged pipeline: \['mini', 'rp2_waymo'\]\)"):
+        pipeline_path("nope")
 
 
 def _run(args, *, env, cwd, ok=True):
