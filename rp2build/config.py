@@ -222,6 +222,9 @@ class BuildSamplesConfig:
     interpolation: Literal["lanczos", "linear", "area"] = _f("lanczos", "resampling filter of the resize")
     image_format: Literal["png", "jpeg"] = _f("png", "encoding of the stored images (png is lossless)")
     plane: Literal["lidar", "prior"] = _f("lidar", "lidar: fitted road plane; prior: camera mounting only, no LiDAR")
+    shutter: Literal["auto", "global"] = _f(
+        "auto", "auto: the shutter model each image declares (rolling shutter); global: assume a global shutter"
+    )
     npz: bool = _f(False, "also write one .npz per sample with dense float32 maps (NaN where no ground truth)")
     row_group_mb: int = _f(64, "target size of a Parquet row group (MB)")
     visibility_window_px: int = _f(

@@ -1,5 +1,15 @@
-"""The data contract of an RP2 dataset as code (``SAMPLES.md``): the versioned sample schema."""
+"""The data contract of an RP2 dataset as code (``SAMPLES.md``): the versioned sample schema.
 
-from schemas.sample_v1 import SAMPLE_SCHEMA, SCHEMA_VERSION, schema_as_json, validate_table
+``SAMPLE_SCHEMA`` / ``validate_table`` are the version-1 columns every shard has (what a v1 reader needs);
+``SAMPLE_SCHEMA_V2`` / ``validate_table_v2`` the full version written by ``build-samples`` (``SCHEMA_VERSION``).
+"""
 
-__all__ = ["SAMPLE_SCHEMA", "SCHEMA_VERSION", "schema_as_json", "validate_table"]
+from schemas.sample_v1 import SAMPLE_SCHEMA, schema_as_json, validate_table
+from schemas.sample_v2 import SAMPLE_SCHEMA as SAMPLE_SCHEMA_V2
+from schemas.sample_v2 import SCHEMA_VERSION, version_of
+from schemas.sample_v2 import validate_table as validate_table_v2
+
+__all__ = [
+    "SAMPLE_SCHEMA", "SAMPLE_SCHEMA_V2", "SCHEMA_VERSION", "schema_as_json", "validate_table", "validate_table_v2",
+    "version_of",
+]  # fmt: skip

@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 
 from rp2build.errors import SchemaError, ShapeError
 from rp2build.io.atomic import atomic_path
-from schemas import SAMPLE_SCHEMA, validate_table
+from schemas import SAMPLE_SCHEMA, SAMPLE_SCHEMA_V2, validate_table, validate_table_v2
 
 #: Columns holding encoded images: uncompressed, no dictionary, no statistics.
 IMAGE_COLUMNS: tuple[str, ...] = ("image_target", "image_source", "image_source_warped")
@@ -64,6 +64,8 @@ def rows_to_table(rows: Sequence[Mapping[str, Any]], schema: pa.Schema = SAMPLE_
     table = pa.Table.from_arrays(arrays, schema=schema)
     if schema is SAMPLE_SCHEMA:
         validate_table(table)
+    elif schema is SAMPLE_SCHEMA_V2:
+        validate_table_v2(table)
     return table
 
 

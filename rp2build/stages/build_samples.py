@@ -24,7 +24,6 @@ buffers one row group of encoded rows. Same input and config give byte-identical
 from __future__ import annotations
 
 import functools
-import math
 import shutil
 from collections import Counter
 from collections.abc import Iterator
@@ -40,24 +39,31 @@ from tqdm.auto import tqdm
 
 from rp2build.config import BuildSamplesConfig, config_as_dict
 from rp2build.errors import InputError, Rp2Error, StageError
+from rp2build.geometry import rolling_shutter as rs
 from rp2build.geometry.camera import Intrinsics, undistort_crop_resize_maps
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, check_rigid, invert_rigid, transform_from_waymo
-from rp2build.geometry.parallax import road_homography
-from rp2build.geometry.plane import CameraPlane, Plane, plane_in_camera
-from rp2build.geometry.projection import project_sparse
+from rp2build.geometry.ground_truth import (  # noqa: F401  (LidarSpacing, visible_points: part of this stage's API)
+    TOP_BEAMS,
+    TOP_COLUMNS,
+    GroundTruth,
+    LidarSpacing,
+    VisibilityParams,
+    ground_truth,
+    visible_points,
+)
+from rp2build.geometry.parallax import apply_homography, road_homography
+from rp2build.geometry.plane import Plane, plane_in_camera
 from rp2build.io.atomic import is_done, mark_done, read_json, read_marker, reset_unit, write_bytes, write_json
 from rp2build.io.npz import npz_bytes
 from rp2build.io.samples import ShardWriter, encode_image, table_rows
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
 from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES
+from schemas import SAMPLE_SCHEMA_V2
 
 STAGE = "build_samples"
 #: A ground-truth point counts as road in the QA when closer than this to the plane (metres).
 ROAD_HEIGHT_TOL_M = 0.05
-#: Waymo TOP range image: beams and columns (used when the calibration gives no per-beam inclinations).
-TOP_BEAMS = 64
-TOP_COLUMNS = 2650
 #: Read buffer of the streaming Parquet readers (bytes): keeps memory at a few rows, not a row group.
 _READ_BUFFER = 1 << 22
 _INTERPOLATION = {"lanczos": cv2.INTER_LANCZOS4, "linear": cv2.INTER_LINEAR, "area": cv2.INTER_AREA}
@@ -131,8 +137,25 @@ def orthonormalized(transform: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class _Pose:
     world_from_vehicle: np.ndarray | None  # (4, 4) vehicle_pose of the frame
-    camera_world_from_vehicle: np.ndarray | None  # (4, 4) camera-time pose
+    camera_world_from_vehicle: np.ndarray | None  # (4, 4) camera-time pose (at pose_timestamp)
     speed_mps: float
+    # The image's timing and velocities (None where extract did not keep them: a global shutter is assumed).
+    pose_timestamp_s: float | None = None
+    linear_velocity_mps: np.ndarray | None = None  # (3,) world axes
+    angular_velocity_radps: np.ndarray | None = None  # (3,) vehicle axes
+    shutter_s: float | None = None
+    trigger_time_s: float | None = None  # absolute, seconds
+    readout_done_time_s: float | None = None  # absolute, seconds
+
+
+def _opt_float(cols: dict[str, list], name: str, i: int) -> float | None:
+    values = cols.get(name)
+    return None if values is None or values[i] is None else float(values[i])
+
+
+def _opt_vector(cols: dict[str, list], name: str, i: int) -> np.ndarray | None:
+    values = cols.get(name)
+    return None if values is None or values[i] is None else np.asarray(values[i], dtype=np.float64)
 
 
 def _read_poses(path: Path, segment: str) -> dict[tuple[int, int], _Pose]:
@@ -149,7 +172,15 @@ def _read_poses(path: Path, segment: str) -> dict[tuple[int, int], _Pose]:
             mat = None if value is None else np.asarray(value, dtype=np.float64).reshape(4, 4)
             mats.append(orthonormalized(mat) if mat is not None and np.all(np.isfinite(mat)) else None)
         speed = cols["speed_mps"][i]
-        out[(int(t), int(cam))] = _Pose(mats[0], mats[1], float("nan") if speed is None else float(speed))
+        out[(int(t), int(cam))] = _Pose(
+            mats[0], mats[1], float("nan") if speed is None else float(speed),
+            pose_timestamp_s=_opt_float(cols, "pose_timestamp_s", i),
+            linear_velocity_mps=_opt_vector(cols, "linear_velocity_mps", i),
+            angular_velocity_radps=_opt_vector(cols, "angular_velocity_radps", i),
+            shutter_s=_opt_float(cols, "shutter_s", i),
+            trigger_time_s=_opt_float(cols, "trigger_time_s", i),
+            readout_done_time_s=_opt_float(cols, "readout_done_time_s", i),
+        )  # fmt: skip
     return out
 
 
@@ -230,6 +261,7 @@ class _CameraSetup:
     valid: np.ndarray  # (H, W) uint8 255 where the stored image has data from the raw image (eroded)
     optical_from_vehicle_cam: np.ndarray  # (4, 4) inv(vehicle_from_cam @ CAM_FROM_OPTICAL)
     vehicle_from_optical: np.ndarray  # (4, 4) vehicle_from_cam @ CAM_FROM_OPTICAL
+    readout_direction: int = rs.GLOBAL_SHUTTER  # Waymo RollingShutterReadOutDirection of the calibration
 
 
 def _calibration(d: dict[str, Any]) -> tuple[Intrinsics, np.ndarray]:
@@ -264,12 +296,16 @@ def _camera_setup(camera: int, cal: dict[str, Any], config: BuildSamplesConfig) 
         camera=camera, raw=raw, stored=stored, map_x=map_x, map_y=map_y, remap_interpolation=flag, resize=two_pass,
         valid=valid,
         optical_from_vehicle_cam=invert_rigid(vehicle_from_optical), vehicle_from_optical=vehicle_from_optical,
+        readout_direction=int(cal.get("rolling_shutter_direction", rs.GLOBAL_SHUTTER)),
     )  # fmt: skip
 
 
-def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, where: str) -> np.ndarray:
-    """Decode, then undistort + crop + resize in one remap (area filter: remap, then resize): the stored
-    (H, W, 3) uint8 BGR image."""
+def _raw_image(jpeg: bytes, cam: _CameraSetup, where: str) -> np.ndarray:
+    """The raw decoded camera image, (H_raw, W_raw, 3) uint8 BGR, as the sensor made it.
+
+    Every resampling of a camera image starts from this one function: the undistort + crop + resize remap and
+    the exact rolling-shutter warp of the source (:func:`_warp_source_exact`).
+    """
     img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{where}: cannot decode the JPEG ({len(jpeg)} bytes)")
@@ -277,214 +313,23 @@ def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, w
         raise InputError(
             f"{where}: image is {img.shape[1]}x{img.shape[0]}, calibration says {cam.raw.width_px}x{cam.raw.height_px}"
         )
+    return img
+
+
+def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, where: str) -> np.ndarray:
+    """Decode, then undistort + crop + resize in one remap (area filter: remap, then resize): the stored
+    (H, W, 3) uint8 BGR image."""
+    return _stored_from_raw(_raw_image(jpeg, cam, where), cam, config)
+
+
+def _stored_from_raw(img: np.ndarray, cam: _CameraSetup, config: BuildSamplesConfig) -> np.ndarray:
+    """The stored image of a raw decoded image (:func:`_raw_image`)."""
     out = cv2.remap(img, cam.map_x, cam.map_y, cam.remap_interpolation, borderMode=cv2.BORDER_CONSTANT,
                     borderValue=0)  # fmt: skip
     if cam.resize:
         size = (cam.stored.width_px, cam.stored.height_px)
         out = cv2.resize(out, size, interpolation=_INTERPOLATION[config.interpolation])
     return out
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Ground truth
-# ----------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class LidarSpacing:
-    """Angular spacing of the LiDAR samples, for the size of a point's footprint in the image.
-
-    Attributes:
-        lidar_in_vehicle: (3,) float64 LiDAR origin in ``vehicle`` (metres).
-        lidar_from_vehicle_rotation: (3, 3) float64.
-        inclinations_rad: (B,) float64 beam inclinations, ascending.
-        azimuth_step_rad: horizontal spacing.
-    """
-
-    lidar_in_vehicle: np.ndarray
-    lidar_from_vehicle_rotation: np.ndarray
-    inclinations_rad: np.ndarray
-    azimuth_step_rad: float
-
-    @classmethod
-    def from_calibration(cls, cal: dict[str, Any] | None, columns: int = TOP_COLUMNS) -> LidarSpacing:
-        """From ``segment.json``'s ``lidars["1"]`` (TOP); defaults to the real TOP when absent."""
-        if cal is None:
-            vfl = np.eye(4)
-            vfl[:3, 3] = (1.43, 0.0, 2.184)
-            lo, hi, incl = -0.306, 0.044, None
-        else:
-            vfl = transform_from_waymo(cal["vehicle_from_lidar"])
-            lo, hi = float(cal["beam_inclination_min_rad"]), float(cal["beam_inclination_max_rad"])
-            incl = cal.get("beam_inclinations_rad")
-        if incl is None or len(incl) < 2:
-            incl = lo + (np.arange(TOP_BEAMS) + 0.5) / TOP_BEAMS * (hi - lo)
-        return cls(
-            lidar_in_vehicle=vfl[:3, 3].copy(),
-            lidar_from_vehicle_rotation=vfl[:3, :3].T.copy(),
-            inclinations_rad=np.sort(np.asarray(incl, dtype=np.float64)),
-            azimuth_step_rad=2.0 * math.pi / columns,
-        )
-
-    def of_points(self, points_vehicle: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per point: range from the LiDAR (metres), local vertical and horizontal spacing (radians); (N,) each."""
-        rel = (points_vehicle - self.lidar_in_vehicle) @ self.lidar_from_vehicle_rotation.T
-        rng = np.linalg.norm(rel, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            elev = np.arcsin(np.clip(rel[:, 2] / rng, -1.0, 1.0))
-        inc = self.inclinations_rad
-        gaps = np.diff(inc)
-        # Spacing at an elevation: the larger of the two gaps around the nearest beam (conservative).
-        centres = 0.5 * (inc[1:] + inc[:-1])
-        pos = np.searchsorted(centres, elev)  # index of the nearest beam
-        left = gaps[np.clip(pos - 1, 0, gaps.size - 1)]
-        right = gaps[np.clip(pos, 0, gaps.size - 1)]
-        return rng, np.maximum(left, right), np.full(rng.shape, self.azimuth_step_rad)
-
-
-def visible_points(
-    u_px: np.ndarray,
-    v_px: np.ndarray,
-    depth_m: np.ndarray,
-    half_u_px: np.ndarray,
-    up_px: np.ndarray,
-    down_px: np.ndarray,
-    width: int,
-    height: int,
-    margin: float,
-) -> np.ndarray:
-    """Visibility test of projected LiDAR points: which ones the camera can see.
-
-    Each point covers a rectangle of the image around its pixel: ``±half_u_px`` across, ``up_px`` rows above
-    (smaller v) and ``down_px`` rows below: the surface patch between it and its LiDAR neighbours. A point is
-    hidden when the patch of another point covers its pixel at a depth smaller than ``depth / (1 + margin)``.
-    The LiDAR sits above and behind the camera, so it sees over and behind object edges; such points fall
-    inside the image of the nearer object, whose patches tile it.
-
-    Args:
-        u_px, v_px: (N,) float64 sub-pixel positions inside the image.
-        depth_m: (N,) float64 z-depths, > 0.
-        half_u_px, up_px, down_px: (N,) int footprint extents, pixels (>= 0).
-        width, height: image size.
-        margin: relative depth margin.
-
-    Returns:
-        (N,) bool, True where visible.
-    """
-    col = np.rint(u_px.astype(np.float32)).astype(np.int64)
-    row = np.rint(v_px.astype(np.float32)).astype(np.int64)
-    pix = row * width + col
-    nearest = np.full((height, width), np.inf, np.float32)
-    depth32 = depth_m.astype(np.float32)
-    hu_all, up_all, down_all = (np.asarray(a, np.int64) for a in (half_u_px, up_px, down_px))
-    # One int64 code per footprint (row-major over the three extents): sorts like the rows, far cheaper.
-    base = int(max(hu_all.max(initial=0), up_all.max(initial=0), down_all.max(initial=0))) + 1
-    codes, inverse = np.unique((hu_all * base + up_all) * base + down_all, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    for g, code in enumerate(codes.tolist()):
-        hu, rest = divmod(code, base * base)
-        up, down = divmod(rest, base)
-        sel = inverse == g
-        zbuf = np.full(height * width, np.inf, np.float32)
-        order = np.argsort(-depth32[sel], kind="stable")  # far first: the nearest write wins
-        zbuf[pix[sel][order]] = depth32[sel][order]
-        zimg = zbuf.reshape(height, width)
-        if hu or up or down:
-            # dst(y) = min over src rows y - down .. y + up: a point at row r covers rows r - up .. r + down.
-            kernel = np.ones((up + down + 1, 2 * hu + 1), np.uint8)
-            zimg = cv2.erode(zimg, kernel, anchor=(hu, down), borderType=cv2.BORDER_CONSTANT,
-                             borderValue=float("inf"))
-        np.minimum(nearest, zimg, out=nearest)
-    return depth_m <= (1.0 + margin) * nearest.reshape(-1)[pix].astype(np.float64)
-
-
-@dataclass(frozen=True)
-class GroundTruth:
-    """The sparse ground truth of a target image (M kept points, ordered by pixel).
-
-    Attributes:
-        u_px, v_px: (M,) float64 sub-pixel positions; col, row: (M,) int64 their pixels.
-        points_optical: (M, 3) float64 target ``optical`` frame.
-        depth_m, height_m, gamma: (M,) float64.
-        label: (M,) int8 (0 where unlabelled).
-        projected, hidden: points inside the image before the z-buffer, points the visibility test dropped.
-    """
-
-    u_px: np.ndarray
-    v_px: np.ndarray
-    col: np.ndarray
-    row: np.ndarray
-    points_optical: np.ndarray
-    depth_m: np.ndarray
-    height_m: np.ndarray
-    gamma: np.ndarray
-    label: np.ndarray
-    projected: int
-    hidden: int
-
-
-def ground_truth(
-    points_vehicle: np.ndarray,
-    labels: np.ndarray,
-    optical_from_vehicle: np.ndarray,
-    K: np.ndarray,
-    width: int,
-    height: int,
-    plane_t: CameraPlane,
-    spacing: LidarSpacing,
-    config: BuildSamplesConfig,
-) -> GroundTruth:
-    """The ground truth of a target image from the LiDAR points of the target frame.
-
-    Args:
-        points_vehicle: (N, 3) float64, the target frame's ``vehicle`` frame (at its ``vehicle_pose`` time).
-        labels: (N,) int8 semantic classes (0 where unlabelled).
-        optical_from_vehicle: (4, 4) target ``optical`` from that ``vehicle`` frame.
-        K: (3, 3) stored target camera matrix; width, height: stored image size.
-        plane_t: the road plane in the target camera.
-        spacing: the LiDAR's angular spacing (footprints of the visibility test).
-        config: visibility parameters.
-    """
-    pts = points_vehicle @ optical_from_vehicle[:3, :3].T + optical_from_vehicle[:3, 3]
-    z = pts[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * pts[:, 0] / z + K[0, 1] * pts[:, 1] / z + K[0, 2]
-        v = K[1, 1] * pts[:, 1] / z + K[1, 2]
-    ok = np.isfinite(pts).all(axis=1) & (z >= 0.1) & (u > -1.0) & (u < width) & (v > -1.0) & (v < height)
-    idx = np.flatnonzero(ok)
-    col = np.rint(u[idx].astype(np.float32)).astype(np.int64)
-    row = np.rint(v[idx].astype(np.float32)).astype(np.int64)
-    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    idx = idx[inside]
-
-    # Footprints: half the gap to the LiDAR neighbours around a point, except above points that stand on
-    # something (object tops): the LiDAR, higher than the camera, sees over an object's top edge, which may lie
-    # up to a full beam gap above its highest LiDAR row; there the patch reaches the full gap upwards.
-    rng, step_v, step_u = spacing.of_points(points_vehicle[idx])
-    scale = rng / z[idx]
-    gap_u, gap_v = K[0, 0] * step_u * scale, K[1, 1] * step_v * scale
-    h = plane_t.height_m - pts[idx] @ plane_t.normal
-    k = config.visibility_footprint
-    min_half = max(0, int(config.visibility_window_px) // 2)
-    cap = int(config.visibility_max_half_px)
-
-    def extent(gap_px: np.ndarray, frac: float | np.ndarray) -> np.ndarray:
-        return np.clip(np.ceil(gap_px * frac - 0.5), min_half, cap).astype(np.int64)
-
-    object_top = np.where(h > config.visibility_object_height_m, max(k, config.visibility_edge_footprint), k)
-    vis = visible_points(u[idx], v[idx], z[idx], extent(gap_u, k), extent(gap_v, object_top), extent(gap_v, k),
-                         width, height, config.visibility_margin)
-
-    seen = idx[vis]
-    sp = project_sparse(pts[seen], K, width, height)
-    keep = seen[sp.index]
-    X = pts[keep]
-    depth = X[:, 2].copy()
-    h = plane_t.height_m - X @ plane_t.normal
-    return GroundTruth(
-        u_px=sp.u_px, v_px=sp.v_px, col=sp.col, row=sp.row, points_optical=X, depth_m=depth, height_m=h,
-        gamma=h / depth, label=labels[keep].astype(np.int8), projected=int(idx.size), hidden=int((~vis).sum()),
-    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -505,8 +350,9 @@ class _FrameImage:
         encoded: the bytes stored in a sample (``image_format``).
     """
 
-    def __init__(self, image: np.ndarray, config: BuildSamplesConfig):
+    def __init__(self, image: np.ndarray, config: BuildSamplesConfig, raw: np.ndarray | None = None):
         self.image = image
+        self.raw = raw  # (H_raw, W_raw, 3) uint8 BGR decoded image (kept for the exact rolling-shutter warp)
         self._config = config
         self._grey: np.ndarray | None = None
         self._encoded: bytes | None = None
@@ -541,6 +387,115 @@ def _dense_label(gt: GroundTruth, width: int, height: int) -> np.ndarray:
     out = np.zeros((height, width), np.int8)
     out[gt.row, gt.col] = gt.label
     return out
+
+
+def _visibility_params(config: BuildSamplesConfig) -> VisibilityParams:
+    return VisibilityParams(
+        window_px=config.visibility_window_px, margin=config.visibility_margin,
+        footprint=config.visibility_footprint, edge_footprint=config.visibility_edge_footprint,
+        object_height_m=config.visibility_object_height_m, max_half_px=config.visibility_max_half_px,
+    )  # fmt: skip
+
+
+def _model_name(camera: rs.RollingShutterCamera, rolling: bool) -> str:
+    """``rolling_shutter:<DIRECTION>``, ``global_shutter`` (declared by the data) or ``assumed_global``."""
+    if not rolling:
+        return "assumed_global"
+    d = camera.timing.direction
+    return "global_shutter" if d == rs.GLOBAL_SHUTTER else f"rolling_shutter:{rs.DIRECTION_NAMES[d]}"
+
+
+def _capture_points(
+    points_vehicle: np.ndarray, world_from_vehicle: np.ndarray, origin: np.ndarray, camera: rs.RollingShutterCamera,
+    plane: Plane, K: np.ndarray, width: int, height: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Capture-time projection of a frame's LiDAR points into its target camera.
+
+    Args:
+        points_vehicle: (N, 3) float64 the frame's ``vehicle`` frame (at its ``vehicle_pose`` time).
+        world_from_vehicle: (4, 4) the frame's ``vehicle_pose``; origin: (3,) subtracted from world positions.
+        camera: the target image's camera (world shifted by ``-origin``); plane: the road plane in that world.
+        K, width, height: stored target camera matrix and size (points far outside it are not solved).
+
+    Returns:
+        ``(points_optical, heights_m, offsets_s)``: (N, 3) each point in the camera at its capture time ``t*``
+        (NaN where not solved or not converged), (N,) its height ``m · X - e`` above the world plane, (N,)
+        ``t* - t_ref`` in seconds.
+    """
+    R, p = world_from_vehicle[:3, :3], world_from_vehicle[:3, 3] - origin
+    X = points_vehicle @ R.T + p
+    heights = X @ plane.normal - plane.offset_m
+    out = np.full(X.shape, np.nan)
+    offsets = np.zeros(X.shape[0])
+    # Candidates: in front of the reference camera, within a wide box around the stored image (the readout
+    # moves a point by at most tens of pixels; this only saves solving for points nowhere near the image).
+    ref = camera.reference_world_from_optical()
+    Xr = (X - ref[:3, 3]) @ ref[:3, :3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * Xr[:, 0] / Xr[:, 2] + K[0, 1] * Xr[:, 1] / Xr[:, 2] + K[0, 2]
+        v = K[1, 1] * Xr[:, 1] / Xr[:, 2] + K[1, 2]
+    cand = np.flatnonzero((Xr[:, 2] > 0.05) & (np.abs(u - width / 2) < width) & (np.abs(v - height / 2) < height))
+    cap = rs.solve_capture(camera, X[cand])
+    good = cand[cap.converged]
+    out[good] = cap.points_optical[cap.converged]
+    offsets[good] = cap.time_s[cap.converged] - camera.reference_time_s
+    return out, heights, offsets
+
+
+def _warp_source_exact(
+    raw_source: np.ndarray, cam: _CameraSetup, target: rs.RollingShutterCamera, source: rs.RollingShutterCamera,
+    plane: Plane, H: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, float]:  # fmt: skip
+    """``image_source_warped`` by the exact rolling-shutter road map: one ``cv2.remap`` of the raw source.
+
+    Convention: ``I_s^w(p) = I_s(q(p))`` (:func:`rp2build.geometry.rolling_shutter.road_map`) where the ray of
+    the stored target pixel ``p`` meets the road ahead; elsewhere ``q`` is the raw pixel of ``H⁻¹ p``. Both
+    are raw source pixels, so the raw decoded image is sampled once.
+
+    Returns:
+        ``(warped, valid, deviation_px)``: (H, W, 3) uint8 BGR; (H, W) uint8 255 where the map lands inside the
+        raw source image (2 px margin); the largest ``|H⁻¹ p - q_stored(p)|`` (stored source pixels) over the
+        road pixels whose both maps land inside the stored source image.
+    """
+    stored, raw = cam.stored, cam.raw
+    W, Himg = stored.width_px, stored.height_px
+    vv, uu = np.mgrid[0:Himg, 0:W].astype(np.float64)
+    uv = np.column_stack([uu.ravel(), vv.ravel()])
+    rm = rs.road_map(target, source, stored.K, uv, plane.normal, plane.offset_m)
+    by_h = apply_homography(np.linalg.inv(H), uv)
+    q = rs.stored_to_raw_pixels(raw, stored.K, by_h)
+    q[rm.on_road] = rm.uv_source_raw_px[rm.on_road]
+    map_x = q[:, 0].reshape(Himg, W).astype(np.float32)
+    map_y = q[:, 1].reshape(Himg, W).astype(np.float32)
+    map_x[~np.isfinite(map_x) | ~np.isfinite(map_y)] = -1e4
+    warped = cv2.remap(raw_source, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    m = 2.0
+    valid = (map_x >= m) & (map_x <= raw.width_px - 1 - m) & (map_y >= m) & (map_y <= raw.height_px - 1 - m)
+    # Deviation of H from the exact map, in stored source pixels, over the road region of the stored image.
+    on = np.flatnonzero(rm.on_road)
+    q_stored = rs.raw_to_stored_pixels(raw, stored.K, rm.uv_source_raw_px[on])
+    dev = np.linalg.norm(by_h[on] - q_stored, axis=1)
+
+    def inside(p: np.ndarray) -> np.ndarray:
+        return (p[:, 0] >= -0.5) & (p[:, 0] <= W - 0.5) & (p[:, 1] >= -0.5) & (p[:, 1] <= Himg - 0.5)
+
+    sel = inside(q_stored) & inside(by_h[on]) & np.isfinite(dev)
+    deviation = float(dev[sel].max()) if np.any(sel) else 0.0
+    return warped, np.where(valid, 255, 0).astype(np.uint8), deviation
+
+
+def _shutter_columns(which: str, camera: rs.RollingShutterCamera, pose: _Pose) -> dict[str, Any]:
+    """The schema-v2 shutter columns of one image (``which``: ``target`` or ``source``)."""
+    w, v, o = rs.motion_in_reference_optical(camera)
+    pose_ts = float("nan") if pose.pose_timestamp_s is None else float(pose.pose_timestamp_s)
+    return {
+        f"readout_direction_{which}": int(camera.timing.direction),
+        f"readout_duration_{which}_s": float(camera.timing.readout_s),
+        f"reference_time_{which}_s": pose_ts + camera.reference_time_s,
+        f"angular_velocity_{which}_radps": _row_values(w),
+        f"linear_velocity_{which}_mps": _row_values(v),
+        f"vehicle_origin_{which}_m": _row_values(o),
+    }
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -601,6 +556,11 @@ class _SegmentBuilder:
             self.planes = _read_planes(fp / "planes.parquet", task.segment)
         features = SegmentFeatures.from_dict(self.info["features"])
         self.features = features
+        # camera name -> shutter model of the target images -> samples; and images whose invalid shutter
+        # parameters were replaced by a global shutter (shutter = "global").
+        self.shutter_models: dict[str, Counter] = {name: Counter() for name in CAMERA_NAMES.values()}
+        self.shutter_invalid: Counter = Counter()
+        self._timings: dict[tuple[int, int], rs.ShutterTiming] = {}
         self.scene, _ = classify_scene(features, config.scenes)
         self.poses = _read_poses(self.ext / "poses.parquet", task.segment)
         self.spacing = LidarSpacing.from_calibration((self.info.get("lidars") or {}).get("1"), config.lidar_columns)
@@ -621,6 +581,56 @@ class _SegmentBuilder:
             raise InputError(f"poses.parquet has no row for frame {t} camera {cam}", segment=self.task.segment)
         return p
 
+    def timing(self, t: int, cam: _CameraSetup, pose: _Pose) -> rs.ShutterTiming:
+        """The readout timing of one image; a global shutter under ``shutter = "global"``.
+
+        Raises:
+            InputError: ``shutter = "auto"`` and the image's shutter parameters are invalid (naming the segment,
+                camera, frame and value); under ``"global"`` they are counted instead.
+        """
+        key = (t, cam.camera)
+        if key in self._timings:
+            return self._timings[key]
+        raw = cam.raw
+        glob = rs.ShutterTiming.global_shutter(raw.width_px, raw.height_px)
+        direction = cam.readout_direction
+        have = pose.pose_timestamp_s is not None and pose.trigger_time_s is not None
+        try:
+            if direction == rs.GLOBAL_SHUTTER:
+                timing = glob
+            elif not have:
+                raise rs.ShutterError("no rolling-shutter timing in poses.parquet (re-run extract)")
+            else:
+                timing = rs.ShutterTiming.from_absolute(
+                    direction, pose.pose_timestamp_s, pose.shutter_s, pose.trigger_time_s, pose.readout_done_time_s,
+                    raw.width_px, raw.height_px,
+                )  # fmt: skip
+        except rs.ShutterError as exc:
+            if self.config.shutter != "global":
+                raise InputError(f"camera {CAMERA_NAMES[cam.camera]} frame {t}: {exc} "
+                                 '(set [build_samples] shutter = "global" to assume a global shutter)',
+                                 segment=self.task.segment) from None  # fmt: skip
+            self.shutter_invalid[CAMERA_NAMES[cam.camera]] += 1
+            timing = glob
+        if self.config.shutter == "global":
+            timing = glob
+        self._timings[key] = timing
+        return timing
+
+    def shutter_camera(self, t: int, cam: _CameraSetup, pose: _Pose, origin: np.ndarray) -> rs.RollingShutterCamera:
+        """The camera of one image at any time, in ``world`` shifted by ``-origin`` (metres)."""
+        timing = self.timing(t, cam, pose)
+        wfv = pose.camera_world_from_vehicle.copy()
+        wfv[:3, 3] -= origin
+        v = np.zeros(3) if pose.linear_velocity_mps is None else pose.linear_velocity_mps
+        w = np.zeros(3) if pose.angular_velocity_radps is None else pose.angular_velocity_radps
+        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(w))):
+            if not timing.is_global:
+                raise InputError(f"camera {CAMERA_NAMES[cam.camera]} frame {t}: velocities not finite "
+                                 f"(linear {v.tolist()}, angular {w.tolist()})", segment=self.task.segment)
+            v, w = np.nan_to_num(v), np.nan_to_num(w)
+        return rs.RollingShutterCamera(cam.raw, timing, rs.CameraMotion(wfv, v, w, cam.vehicle_from_optical))
+
     def build(self) -> dict[str, Any]:
         config, task = self.config, self.task
         out = Path(config.out)
@@ -631,8 +641,11 @@ class _SegmentBuilder:
             image_uses[(s, c)] += 1
             lidar_uses[t] += 1
         images = _SortedRows(self.ext / "images.parquet", ("timestamp_us", "camera"), ("jpeg",), image_uses)
-        lidar = _SortedRows(self.ext / "lidar.parquet", ("timestamp_us",), ("labelled", "points_vehicle", "label"),
-                            lidar_uses)
+        lidar_path = self.ext / "lidar.parquet"
+        lidar_columns = ("labelled", "points_vehicle", "label")
+        if "return_index" in pq.read_schema(lidar_path).names:  # extract of schema v2 and later
+            lidar_columns += ("return_index",)
+        lidar = _SortedRows(lidar_path, ("timestamp_us",), lidar_columns, lidar_uses)
         shard = shard_path(out, task.split, task.segment)
         npz_root = npz_dir(out, task.split, task.segment)
         if npz_root.exists():
@@ -642,7 +655,7 @@ class _SegmentBuilder:
         # The current pair's frames, processed (decoded, remapped, grey, encoded): with s = t - 1 each frame is
         # the target of one pair and the source of the next, so all of it is done once per frame, not per pair.
         processed: dict[tuple[int, int], _FrameImage] = {}
-        with ShardWriter(shard, config.row_group_mb) as writer:
+        with ShardWriter(shard, config.row_group_mb, schema=SAMPLE_SCHEMA_V2) as writer:
             for t, cam, s in tqdm(self.pairs, desc=task.segment[:24], unit="pair", leave=False, disable=None):
                 needed = {(t, cam), (s, cam)}
                 processed = {k: v for k, v in processed.items() if k in needed}
@@ -677,6 +690,8 @@ class _SegmentBuilder:
             "lidar_points_projected": int(stats["projected"]),
             "lidar_points_hidden": int(stats["hidden"]),
             "npz": int(stats["npz"]),
+            "shutter": {name: dict(sorted(c.items())) for name, c in self.shutter_models.items() if c},
+            "shutter_invalid_assumed_global": dict(sorted(self.shutter_invalid.items())),
         }
         tqdm.write(
             f"rp2build build-samples: {task.split}/{task.segment}: {writer.rows} samples of {len(self.pairs)} pairs"
@@ -690,8 +705,8 @@ class _SegmentBuilder:
             if row is None:
                 raise InputError(f"images.parquet has no image of frame {key[0]} camera {key[1]}",
                                  segment=self.task.segment, path=str(images.path))
-            image = _process_image(row["jpeg"], cam, self.config, f"frame {key[0]} camera {key[1]}")
-            processed[key] = _FrameImage(image, self.config)
+            raw = _raw_image(row["jpeg"], cam, f"frame {key[0]} camera {key[1]}")
+            processed[key] = _FrameImage(_stored_from_raw(raw, cam, self.config), self.config, raw)
         return processed[key]
 
     def build_pair(
@@ -706,16 +721,28 @@ class _SegmentBuilder:
             raise _Skip("invalid_pose")
         plane, plane_source, inliers, rmse = _world_plane(config, self.planes, t, pose_t)
 
-        # Poses: relative transforms first, then the fixed camera mounting.
+        # Poses: relative transforms first, then the fixed camera mounting. Under the rolling-shutter model every
+        # world quantity is taken relative to the target camera-time position (a real segment sits ~15 km from
+        # the world origin), and the pair quantities use each image's reference pose (at t_ref).
+        origin = pose_t.camera_world_from_vehicle[:3, 3].copy()
+        rs_t = self.shutter_camera(t, cam, pose_t, origin)
+        rs_s = self.shutter_camera(s, cam, pose_s, origin)
+        rolling = config.shutter != "global"
+        local_plane = Plane(normal=plane.normal, offset_m=float(plane.offset_m - plane.normal @ origin))
         C, C_inv = cam.vehicle_from_optical, cam.optical_from_vehicle_cam
-        target_from_source = C_inv @ relative_transform(pose_t.camera_world_from_vehicle,
-                                                        pose_s.camera_world_from_vehicle) @ C
-        optical_t_from_vehicle = C_inv @ relative_transform(pose_t.camera_world_from_vehicle,
-                                                            pose_t.world_from_vehicle)
-        world_from_optical_t = pose_t.camera_world_from_vehicle @ C
-        world_from_optical_s = pose_s.camera_world_from_vehicle @ C
-        plane_t = plane_in_camera(plane, invert_rigid(world_from_optical_t))
-        plane_s = plane_in_camera(plane, invert_rigid(world_from_optical_s))
+        if not rolling:  # shutter = "global": the images' own poses (today's model)
+            target_from_source = C_inv @ relative_transform(pose_t.camera_world_from_vehicle,
+                                                            pose_s.camera_world_from_vehicle) @ C
+            world_from_optical_t = pose_t.camera_world_from_vehicle @ C
+            world_from_optical_s = pose_s.camera_world_from_vehicle @ C
+            plane_t = plane_in_camera(plane, invert_rigid(world_from_optical_t))
+            plane_s = plane_in_camera(plane, invert_rigid(world_from_optical_s))
+        else:
+            world_from_optical_t = rs_t.reference_world_from_optical()
+            world_from_optical_s = rs_s.reference_world_from_optical()
+            target_from_source = relative_transform(world_from_optical_t, world_from_optical_s)
+            plane_t = plane_in_camera(local_plane, invert_rigid(world_from_optical_t))
+            plane_s = plane_in_camera(local_plane, invert_rigid(world_from_optical_s))
         if not (plane_t.height_m > 0.0 and plane_s.height_m > 0.0):
             raise _Skip("plane_failed:above_camera")
         R, T = target_from_source[:3, :3], target_from_source[:3, 3]
@@ -736,7 +763,23 @@ class _SegmentBuilder:
         if labels.shape[0] != pts.shape[0]:
             raise InputError(f"lidar.parquet frame {t}: {labels.shape[0]} labels for {pts.shape[0]} points",
                              segment=self.task.segment)
-        gt = ground_truth(pts, labels, optical_t_from_vehicle, K, W, Himg, plane_t, self.spacing, config)
+        returns = lrow.get("return_index")
+        returns = np.zeros(pts.shape[0], np.int8) if returns is None else np.asarray(returns, dtype=np.int8)
+        if returns.shape[0] != pts.shape[0]:
+            raise InputError(f"lidar.parquet frame {t}: {returns.shape[0]} returns for {pts.shape[0]} points",
+                             segment=self.task.segment)
+        params = _visibility_params(config)
+        if not rolling:
+            optical_t_from_vehicle = C_inv @ relative_transform(pose_t.camera_world_from_vehicle,
+                                                                pose_t.world_from_vehicle)
+            pts_t = pts @ optical_t_from_vehicle[:3, :3].T + optical_t_from_vehicle[:3, 3]
+            heights = plane_t.height_m - pts_t @ plane_t.normal
+            capture_offset = np.zeros(pts.shape[0])
+        else:
+            pts_t, heights, capture_offset = _capture_points(pts, pose_t.world_from_vehicle, origin, rs_t,
+                                                             local_plane, K, W, Himg)  # fmt: skip
+        gt = ground_truth(pts_t, pts, labels, heights, K, W, Himg, self.spacing, params)
+        gt_offset = capture_offset[gt.index]
         road = np.abs(gt.height_m) < ROAD_HEIGHT_TOL_M
         if labelled:
             road |= np.isin(gt.label, ROAD_CLASSES)
@@ -745,10 +788,15 @@ class _SegmentBuilder:
         frame_t = self._image((t, cam_id), images, processed, cam)
         frame_s = self._image((s, cam_id), images, processed, cam)
         img_t, img_s = frame_t.image, frame_s.image
-        warped = cv2.warpPerspective(img_s, H, (W, Himg), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                     borderValue=0)
-        warped_valid = cv2.warpPerspective(cam.valid, H, (W, Himg), flags=cv2.INTER_LINEAR,
-                                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        exact = rolling and not (rs_t.timing.is_global and rs_s.timing.is_global)
+        if exact:
+            warped, warped_valid, deviation = _warp_source_exact(frame_s.raw, cam, rs_t, rs_s, local_plane, H)
+        else:
+            warped = cv2.warpPerspective(img_s, H, (W, Himg), flags=cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
+            warped_valid = cv2.warpPerspective(cam.valid, H, (W, Himg), flags=cv2.INTER_LINEAR,
+                                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
+            deviation = 0.0  # H is the exact road map of a global-shutter pair (identity 1)
         ok = road & (warped_valid[gt.row, gt.col] == 255) & (cam.valid[gt.row, gt.col] == 255)
         if not np.any(ok):
             raise _Skip("no_road_points")
@@ -759,6 +807,7 @@ class _SegmentBuilder:
         stats["gt_points"] += len(gt.depth_m)
         stats["projected"] += gt.projected
         stats["hidden"] += gt.hidden
+        self.shutter_models[CAMERA_NAMES[cam_id]][_model_name(rs_t, rolling)] += 1
 
         fmt = config.image_format
         enc = {"png_compression": config.png_compression, "jpeg_quality": config.jpeg_quality}
@@ -799,6 +848,14 @@ class _SegmentBuilder:
             "plane_rmse_m": rmse,
             "road_error_unwarped": err_unwarped,
             "road_error_warped": err_warped,
+            # --- schema v2: rolling shutter (schemas/sample_v2.py) -------------------------------------------
+            **_shutter_columns("target", rs_t, pose_t),
+            **_shutter_columns("source", rs_s, pose_s),
+            "shutter_model": _model_name(rs_t, rolling),
+            "gt_capture_offset_s": gt_offset.astype(np.float32),
+            "gt_return": returns[gt.index].astype(np.int8),
+            "homography_max_deviation_px": float(deviation),
+            # --- end of the rolling-shutter block ------------------------------------------------------------
         }
         arrays: dict[str, np.ndarray] = {}
         if config.npz:

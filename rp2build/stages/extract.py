@@ -61,6 +61,12 @@ POSES_SCHEMA = pa.schema(
         ("camera_world_from_vehicle", pa.list_(pa.float64(), 16)),
         ("pose_timestamp_s", pa.float64()),
         ("speed_mps", pa.float32()),
+        # The image's motion and readout timing (rolling shutter; null for frames no pair uses).
+        ("linear_velocity_mps", pa.list_(pa.float64(), 3)),  # vehicle origin, world axes
+        ("angular_velocity_radps", pa.list_(pa.float64(), 3)),  # vehicle axes
+        ("shutter_s", pa.float64()),
+        ("trigger_time_s", pa.float64()),  # absolute, seconds (Waymo camera_trigger_time)
+        ("readout_done_time_s", pa.float64()),  # absolute, seconds (Waymo camera_readout_done_time)
     ]
 )
 IMAGES_SCHEMA = pa.schema([("timestamp_us", pa.int64()), ("camera", pa.int8()), ("jpeg", pa.binary())])
@@ -71,6 +77,7 @@ LIDAR_SCHEMA = pa.schema(
         ("points_vehicle", pa.list_(pa.float32())),
         ("label", pa.list_(pa.int8())),
         ("laser", pa.list_(pa.int8())),
+        ("return_index", pa.list_(pa.int8())),  # LiDAR return, 1 or 2
     ]
 )
 
@@ -260,6 +267,7 @@ class _KeptLidar:
     points: np.ndarray  # (N, 3) float32, vehicle
     label: np.ndarray  # (N,) int8
     laser: np.ndarray  # (N,) int8
+    return_index: np.ndarray  # (N,) int8, 1 or 2
 
 
 def _calibration_dict(cal: CameraCalibration) -> dict[str, Any]:
@@ -326,6 +334,7 @@ def _poses_table(
     vehicle_poses: Mapping[int, np.ndarray],
     camera_poses: Mapping[int, Mapping[int, Any]],
     velocities: Mapping[int, Mapping[int, np.ndarray]],
+    timing: Mapping[tuple[int, int], _ImageTiming] | None = None,
 ) -> pa.Table:
     cols: dict[str, list] = {name: [] for name in POSES_SCHEMA.names}
     for t in stamps:
@@ -341,6 +350,12 @@ def _poses_table(
             cols["camera_world_from_vehicle"].append(None if pose is None else pose.reshape(16).astype(float).tolist())
             cols["pose_timestamp_s"].append(None if pose_ts is None else float(pose_ts))
             cols["speed_mps"].append(None if vel is None else float(np.linalg.norm(vel)))
+            tm = (timing or {}).get((int(t), int(cam)))
+            cols["linear_velocity_mps"].append(None if tm is None else tm.linear_velocity_mps.tolist())
+            cols["angular_velocity_radps"].append(None if tm is None else tm.angular_velocity_radps.tolist())
+            cols["shutter_s"].append(None if tm is None else tm.shutter_s)
+            cols["trigger_time_s"].append(None if tm is None else tm.trigger_time_s)
+            cols["readout_done_time_s"].append(None if tm is None else tm.readout_done_time_s)
     return pa.table({k: pa.array(v, type=POSES_SCHEMA.field(k).type) for k, v in cols.items()}, schema=POSES_SCHEMA)
 
 
@@ -377,6 +392,7 @@ def _lidar_table(kept: Mapping[int, _KeptLidar]) -> pa.Table:
             "points_vehicle": _list_array([f.points.reshape(-1) for f in frames], pa.float32()),
             "label": _list_array([f.label for f in frames], pa.int8()),
             "laser": _list_array([f.laser for f in frames], pa.int8()),
+            "return_index": _list_array([f.return_index for f in frames], pa.int8()),
         },
         schema=LIDAR_SCHEMA,
     )
@@ -466,14 +482,38 @@ class _LidarSpill:
         self.path.unlink(missing_ok=True)
 
 
-def _jpegs(frames: Iterable[Any], cam: int) -> Iterator[tuple[int, int, bytes]]:
+@dataclass(frozen=True)
+class _ImageTiming:
+    """What the rolling-shutter model needs of one image (from its :class:`CameraImage`)."""
+
+    linear_velocity_mps: np.ndarray  # (3,) world axes
+    angular_velocity_radps: np.ndarray  # (3,) vehicle axes
+    shutter_s: float
+    trigger_time_s: float  # absolute
+    readout_done_time_s: float  # absolute
+
+    @classmethod
+    def of(cls, image: Any) -> _ImageTiming:
+        return cls(
+            np.asarray(image.linear_velocity_mps, dtype=np.float64).reshape(3),
+            np.asarray(image.angular_velocity_radps, dtype=np.float64).reshape(3),
+            float(image.shutter_s), float(image.trigger_time_s), float(image.readout_done_time_s),
+        )  # fmt: skip
+
+
+def _jpegs(frames: Iterable[Any], cam: int, timing: dict | None = None) -> Iterator[tuple[int, int, bytes]]:
     for frame in frames:
-        yield frame.timestamp_us, cam, bytes(frame.cameras[cam].jpeg)
+        image = frame.cameras[cam]
+        if timing is not None:
+            timing[(int(frame.timestamp_us), cam)] = _ImageTiming.of(image)
+        yield frame.timestamp_us, cam, bytes(image.jpeg)
 
 
-def _image_rows(segment: Any, pairs: Sequence[Any], cameras: Sequence[int], name: str) -> Iterator[tuple]:
+def _image_rows(
+    segment: Any, pairs: Sequence[Any], cameras: Sequence[int], name: str, timing: dict | None = None
+) -> Iterator[tuple]:
     """``(timestamp_us, camera, jpeg)`` of every image a planned pair uses, sorted, streamed (one reader per
-    camera, merged)."""
+    camera, merged); each image's :class:`_ImageTiming` goes into ``timing[(timestamp_us, camera)]``."""
     streams = []
     for cam in cameras:
         frames_cam = sorted({p.target_us for p in pairs if p.camera == cam} | {p.source_us for p in pairs
@@ -481,7 +521,7 @@ def _image_rows(segment: Any, pairs: Sequence[Any], cameras: Sequence[int], name
         if frames_cam:
             frames = segment.iter_frames(cameras=(cam,), lasers=(), timestamps=frames_cam, with_images=True,
                                          with_lidar=False)  # fmt: skip
-            streams.append(_jpegs(frames, cam))
+            streams.append(_jpegs(frames, cam, timing))
     total = len({(p.target_us, p.camera) for p in pairs} | {(p.source_us, p.camera) for p in pairs})
     yield from tqdm(heapq.merge(*streams, key=lambda row: row[:2]), total=total, desc=f"{name[:24]} images",
                     unit="frame", leave=False, disable=None)  # fmt: skip
@@ -565,7 +605,8 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                             frame_views[cam] = (views[cam], pose, vehicle_from_cam[cam])
                     if lidar is None or n_points == 0:
                         spill.add(t, _KeptLidar(t in labelled_set, np.zeros((0, 3), np.float32),
-                                                np.zeros(0, np.int8), np.zeros(0, np.int8)))  # fmt: skip
+                                                np.zeros(0, np.int8), np.zeros(0, np.int8),
+                                                np.zeros(0, np.int8)))  # fmt: skip
                     else:
                         mask = keep_mask(lidar, frame.world_from_vehicle, frame_views, config.ground_classes)
                         labels = lidar.labels[mask] if lidar.labels is not None else np.zeros(int(mask.sum()))
@@ -574,6 +615,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                             points=lidar.points_vehicle[mask].astype(np.float32),
                             label=labels.astype(np.int8),
                             laser=lidar.laser[mask].astype(np.int8),
+                            return_index=np.asarray(lidar.return_index)[mask].astype(np.int8),
                         ))  # fmt: skip
                     del frame, lidar
                     bar.update(1)
@@ -591,7 +633,8 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         # The JPEGs, streamed from the input into images.parquet (memory: one row group of them).
         with _RowGroupWriter(unit / "images.parquet", IMAGES_SCHEMA, IMAGES_PER_ROW_GROUP, compression="none",
                              use_dictionary=False) as image_writer:  # fmt: skip
-            for t, cam, jpeg in _image_rows(segment, plan.pairs, cameras, task.segment):
+            timing: dict[tuple[int, int], _ImageTiming] = {}
+            for t, cam, jpeg in _image_rows(segment, plan.pairs, cameras, task.segment, timing):
                 image_writer.add(_images_table({(t, cam): jpeg}))
         sizes["images.parquet"] = (unit / "images.parquet").stat().st_size
         inputs = _input_paths(segment)
@@ -601,7 +644,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
 
     sizes["poses.parquet"] = _write_parquet(
         unit / "poses.parquet",
-        _poses_table(stamps, cameras, vehicle_poses, camera_poses, velocities),
+        _poses_table(stamps, cameras, vehicle_poses, camera_poses, velocities, timing),
         row_group_size=1 << 20,
         compression="zstd",
         compression_level=_ZSTD_LEVEL,

@@ -11,7 +11,7 @@ from rp2build.io.atomic import MARKER, read_json
 from rp2build.io.samples import IMAGE_COLUMNS, decode_image, iter_sample_rows
 from rp2build.stages import build_samples, verify
 from rp2build.stages.build_samples import LidarSpacing, relative_transform, visible_points
-from schemas import SAMPLE_SCHEMA, validate_table
+from schemas import SAMPLE_SCHEMA, SAMPLE_SCHEMA_V2, validate_table, validate_table_v2
 from tests.stages.conftest import DEFAULT_SEGMENTS, make_synth_root
 from tests.stages.samples_helpers import (
     CROP_480,
@@ -88,8 +88,9 @@ def test_stage_writes_schema_valid_shards_with_markers(synth_root, out):
     for path in paths:
         split, segment = path.parent.name, path.stem
         pf = pq.ParquetFile(path)
-        validate_table(pf.read())
-        assert pf.schema_arrow.equals(SAMPLE_SCHEMA, check_metadata=False)
+        validate_table(pf.read())  # a v1 reader keeps working
+        validate_table_v2(pf.read())
+        assert pf.schema_arrow.equals(SAMPLE_SCHEMA_V2, check_metadata=False)
         marker = read_json(out / "build_samples" / split / segment / MARKER)
         seg = read_json(out / "extract" / split / segment / "segment.json")
         rows = list(iter_sample_rows(path, columns=[c for c in SAMPLE_SCHEMA.names if c not in IMAGE_COLUMNS]))
