@@ -270,6 +270,13 @@ class VerifyConfig:
     flow_tol_px: float = _f(1e-3, "residual flow: |p_t + u_res(gamma) - H p_s| max over ground-truth points (px)")
     image_tol: float = _f(0.01, "stored warped image against the source warped by the stored H: mean |diff| (0..1)")
     check_images: bool = _f(True, "decode the images: sizes, and the warped image against the stored H")
+    capture_time_tol_s: float = _f(
+        5e-7, "rolling shutter: |time of the raw pixel of a ground-truth point - its stored capture time| (s)"
+    )
+    capture_points: int = _f(512, "rolling shutter: ground-truth points per sample checked (identity 6, gamma)")
+    projection_max_median_px: float = _f(
+        1.0, "lidar_camera_projection self-check: largest median offset (px) of a segment's camera"
+    )
     max_failures: int = _f(20, "print at most this many failures (all are counted)")
 
 

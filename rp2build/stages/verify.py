@@ -14,6 +14,15 @@ Checks, each failure named by sample (or shard, manifest) and check:
 - ``warp``: ``road_error_warped`` below ``road_error_unwarped`` (per sample with a tolerance, and their means over
   the dataset by ``min_warp_gain``); ``images``: sizes, and the stored warped image equals the stored source
   warped by the stored ``H``;
+- ``rolling_shutter`` (schema-v2 rows whose images have a readout, :func:`check_rolling_shutter`): identity 6 on a
+  subsample of the ground truth (the raw pixel of each stored point, through the camera calibration of
+  ``OUT/extract``, has the point's stored capture time, within ``capture_time_tol_s``), and depth and height
+  back from gamma with the plane in the camera at each point's capture time (rebuilt from the stored v2 columns;
+  ``gamma_rel_tol``). For those rows identity 4 with the reference plane, identity 2 and the image check against
+  ``H`` do not apply (``GEOMETRY.md``, "Rolling shutter") and are skipped, counted;
+- ``projection``: the ``lidar_camera_projection`` self-check of extract (median offset of the builder's
+  capture-time projection of the TOP points from Waymo's, per segment and camera) at most
+  ``projection_max_median_px``;
 - ``manifest``: each line of ``OUT/splits/*.jsonl`` points to a real row with that ``sample_id``; every sample of
   ``train`` / ``val`` is in exactly one ``<name>_<scene>`` manifest (that of its scene), and every row of a split is
   in its manifest;
@@ -36,7 +45,8 @@ import numpy as np
 
 from rp2build.config import VerifyConfig
 from rp2build.errors import Rp2Error, SchemaError, StageError
-from rp2build.geometry.camera import project, unproject
+from rp2build.geometry import rolling_shutter as rs
+from rp2build.geometry.camera import Intrinsics, project, unproject
 from rp2build.geometry.checks import as_camera_matrix
 from rp2build.geometry.frames import check_rigid
 from rp2build.geometry.parallax import apply_homography, depth_height_from_gamma, residual_flow
@@ -189,8 +199,12 @@ def check_geometry(row: dict[str, Any], config: VerifyConfig, report: Report, wh
     if label.min() < 0 or label.max() > max(SEMANTIC_CLASSES):
         report.fail(where, "gamma", f"gt_label outside 0..{max(SEMANTIC_CLASSES)}")
 
-    # Identity 4: depth and height back from gamma.
     pts = np.column_stack([u, v])
+    if is_rolling_shutter(row):  # identities 4 (capture-time plane) and 6: check_rolling_shutter
+        report.counts["rolling_shutter_rows"] += 1
+        return
+
+    # Identity 4: depth and height back from gamma.
     z2, h2 = depth_height_from_gamma(pts, gamma, K, n_t, d_t)
     depth_err = float(np.max(np.abs(z2 - depth) / depth))
     height_err = float(np.max(np.abs(h2 - height) / depth))
@@ -231,6 +245,8 @@ def check_images(row: dict[str, Any], config: VerifyConfig, report: Report, wher
         if imgs[name].shape[:2] != (Himg, W):
             report.fail(where, "images", f"{name} is {imgs[name].shape[1]}x{imgs[name].shape[0]}, row says {W}x{Himg}")
             return
+    if is_rolling_shutter(row):  # warped by the exact rolling-shutter road map, not by H
+        return
     H = _vec(row, "homography", (3, 3))
     rewarped = cv2.warpPerspective(imgs["image_source"], H, (W, Himg), flags=cv2.INTER_LINEAR,
                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -241,7 +257,100 @@ def check_images(row: dict[str, Any], config: VerifyConfig, report: Report, wher
                                      f"mean |diff| {diff:.4f} (tolerance {config.image_tol:g})")
 
 
-def _check_row(row: dict[str, Any], split: str, segment: str, config: VerifyConfig, report: Report) -> str:
+def is_rolling_shutter(row: dict[str, Any]) -> bool:
+    """A schema-v2 row whose target or source image was read out over a non-zero time."""
+    return float(row.get("readout_duration_target_s") or 0.0) > 0.0 or float(
+        row.get("readout_duration_source_s") or 0.0
+    ) > 0.0
+
+
+def camera_calibrations(out: Path, split: str, segment: str) -> dict[int, Intrinsics]:
+    """Raw intrinsics of every camera of an extracted segment (``OUT/extract/<split>/<segment>/segment.json``);
+    {} when the segment has no extract output."""
+    path = out / "extract" / split / segment / "segment.json"
+    if not path.is_file():
+        return {}
+    cams = read_json(path).get("cameras") or {}
+    out_cams = {}
+    for key, c in cams.items():
+        out_cams[int(key)] = Intrinsics.from_waymo(
+            float(c["f_u_px"]), float(c["f_v_px"]), float(c["c_u_px"]), float(c["c_v_px"]),
+            np.asarray(c["distortion"], dtype=np.float64), int(c["width_px"]), int(c["height_px"]),
+        )  # fmt: skip
+    return out_cams
+
+
+def check_rolling_shutter(
+    row: dict[str, Any], raw: Intrinsics | None, config: VerifyConfig, report: Report, where: str
+) -> None:
+    """Identities 6 and 4 (capture-time plane) of a rolling-shutter row, on a subsample of its ground truth.
+
+    Rebuilds, from the stored v2 columns, the target camera at each point's capture time
+    ``t* = reference_time_target_s + gt_capture_offset_s``: ``X_ref = A X + b`` with ``A = Exp(Δ ω)``,
+    ``b = o - A o + Δ v``. Identity 6: the raw pixel of the stored point (``K_raw distort(K⁻¹ p)``, the
+    calibration of ``OUT/extract``) has the time ``t*`` (tolerance ``capture_time_tol_s``). Identity 4: depth and
+    height back from gamma with the plane at ``t*`` (``n* = Aᵀ n_t``, ``d* = d_t - n_t · b``) match the stored
+    ones (``gamma_rel_tol``, relative to depth).
+    """
+    if not is_rolling_shutter(row):
+        return
+    u, v = np.asarray(row["gt_u_px"], np.float64), np.asarray(row["gt_v_px"], np.float64)
+    depth, height = np.asarray(row["gt_depth_m"], np.float64), np.asarray(row["gt_height_m"], np.float64)
+    gamma, offset = np.asarray(row["gt_gamma"], np.float64), np.asarray(row["gt_capture_offset_s"], np.float64)
+    n = u.shape[0]
+    if offset.shape != (n,):
+        report.fail(where, "rolling_shutter", f"gt_capture_offset_s has {offset.shape[0]} values for {n} points")
+        return
+    if n == 0:
+        return
+    rng = np.random.default_rng(int(row["timestamp_target_us"]) % (2**32))
+    sel = np.sort(rng.choice(n, size=min(n, int(config.capture_points)), replace=False))
+    K = _vec(row, "intrinsics", (3, 3))
+    pts = np.column_stack([u[sel], v[sel]])
+    # Identity 4 with the plane in the camera at each point's capture time.
+    A, b = rs.optical_ref_from_optical_at(
+        _vec(row, "angular_velocity_target_radps", (3,)), _vec(row, "linear_velocity_target_mps", (3,)),
+        _vec(row, "vehicle_origin_target_m", (3,)), offset[sel],
+    )  # fmt: skip
+    n_t, d_t = _vec(row, "plane_normal_target", (3,)), float(row["camera_height_target_m"])
+    n_star = np.einsum("nji,j->ni", A, n_t)  # Aᵀ n_t
+    d_star = d_t - b @ n_t
+    rays = np.column_stack([pts, np.ones(len(sel))]) @ np.linalg.inv(K).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z2 = d_star / (gamma[sel] + np.einsum("ni,ni->n", n_star, rays))
+    h2 = gamma[sel] * z2
+    depth_err = float(np.max(np.abs(z2 - depth[sel]) / depth[sel]))
+    height_err = float(np.max(np.abs(h2 - height[sel]) / depth[sel]))
+    report.measure("rolling shutter: gamma -> depth, capture-time plane (relative)", depth_err, where)
+    report.measure("rolling shutter: gamma -> height, capture-time plane (relative to depth)", height_err, where)
+    if not (depth_err <= config.gamma_rel_tol and height_err <= config.gamma_rel_tol):
+        report.fail(where, "rolling_shutter", f"depth/height back from gamma with the capture-time plane differ by "
+                                              f"{depth_err:.3g} / {height_err:.3g} (relative to depth; tolerance "
+                                              f"{config.gamma_rel_tol:g})")  # fmt: skip
+    # Identity 6: the raw pixel of the stored point is read at its capture time.
+    if raw is None:
+        report.counts["rolling_shutter_no_calibration"] += 1
+        return
+    direction, readout = int(row["readout_direction_target"]), float(row["readout_duration_target_s"])
+    try:
+        timing = rs.ShutterTiming(direction, 0.0, 0.0, readout, raw.width_px, raw.height_px)
+    except rs.ShutterError as exc:
+        report.fail(where, "rolling_shutter", f"target shutter columns: {exc}")
+        return
+    raw_px = rs.stored_to_raw_pixels(raw, K, pts)
+    t_ref = rs.reference_time(timing, raw.cx + 0.5, raw.cy + 0.5)
+    predicted = rs.pixel_time(timing, raw_px[:, 0] + 0.5, raw_px[:, 1] + 0.5) - t_ref
+    err = float(np.max(np.abs(predicted - offset[sel])))
+    report.measure("rolling shutter: raw pixel time - capture time (s)", err, where)
+    if not err <= config.capture_time_tol_s:
+        report.fail(where, "rolling_shutter", f"a ground-truth point lies on a raw pixel read {err:.3g} s from its "
+                                              f"capture time (tolerance {config.capture_time_tol_s:g} s)")
+
+
+def _check_row(
+    row: dict[str, Any], split: str, segment: str, config: VerifyConfig, report: Report,
+    cameras: dict[int, Intrinsics] | None = None,
+) -> str:  # fmt: skip
     sid = str(row["sample_id"])
     cam, t = int(row["camera"]), int(row["timestamp_target_us"])
     expected = f"{segment}/{CAMERA_NAMES.get(cam, '?')}/{t}"
@@ -271,6 +380,10 @@ def _check_row(row: dict[str, Any], split: str, segment: str, config: VerifyConf
                                      f"{config.warp_sample_tol:g}: the homography does not align the road")
     if config.check_images:
         check_images(row, config, report, sid)
+    try:
+        check_rolling_shutter(row, (cameras or {}).get(cam), config, report, sid)
+    except Rp2Error as exc:
+        report.fail(sid, "rolling_shutter", str(exc))
     return sid
 
 
@@ -289,6 +402,7 @@ def check_shard(path: Path, out: Path, config: VerifyConfig, report: Report, ind
         report.fail(rel, "schema", f"cannot read: {exc}")
         return
     columns = None if config.check_images else [n for n in pf.schema_arrow.names if n not in IMAGE_COLUMNS]
+    cameras = camera_calibrations(out, split, segment)
     entries: list[tuple[str, str]] = []
     last: tuple[int, int] | None = None
     for _, table in iter_row_groups(path, columns):
@@ -300,7 +414,7 @@ def check_shard(path: Path, out: Path, config: VerifyConfig, report: Report, ind
             return
         for row in table_rows(table):
             report.counts["rows"] += 1
-            sid = _check_row(row, split, segment, config, report)
+            sid = _check_row(row, split, segment, config, report, cameras)
             key = (int(row["timestamp_target_us"]), int(row["camera"]))
             if last is not None and not key > last:
                 report.fail(sid, "identity", f"rows not sorted by (timestamp_target_us, camera): {key} after {last}")
