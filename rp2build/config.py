@@ -166,6 +166,9 @@ class ExtractConfig:
     visibility_margin_px: float = _f(
         16.0, "keep LiDAR points projecting up to this far outside a planned camera's raw image (pixels)"
     )
+    projection_check_frames: int = _f(
+        3, "lidar_camera_projection self-check: planned target frames per segment compared (0: no check)"
+    )
     sampling: SamplingConfig = field(default_factory=SamplingConfig, metadata={"help": "the pair plan"})
     execution: ExecutionConfig = field(
         default_factory=ExecutionConfig, metadata={"help": "where the segments run", "runtime": True}

@@ -111,12 +111,15 @@ class LidarPoints:
         return_index: (N,) int8, 1 or 2 (first or second return).
         labels: (N,) int8 semantic class per point (0 = undefined), or None when the frame has no
             ``lidar_segmentation`` row. Points of lasers other than TOP are 0 in a labelled frame.
+        pixel_index: (N,) int64 index of each point's pixel in the C-order flattened (H, W) range image of its
+            laser and return, or None when the source has no range images.
     """
 
     points_vehicle: np.ndarray
     laser: np.ndarray
     return_index: np.ndarray
     labels: np.ndarray | None = None
+    pixel_index: np.ndarray | None = None
 
     @property
     def labelled(self) -> bool:

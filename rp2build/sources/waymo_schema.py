@@ -87,6 +87,14 @@ ST_LIDAR_COUNTS_COUNTS = _col(_ST, "lidar_object_counts.counts")
 ST_CAMERA_COUNTS_TYPES = _col(_ST, "camera_object_counts.types")
 ST_CAMERA_COUNTS_COUNTS = _col(_ST, "camera_object_counts.counts")
 
+# --- lidar_camera_projection (optional, TOP only: Waymo's projections of the points into the cameras) -----------
+# [H, W, 6] pixel-aligned with the lidar range image: camera of the 1st projection (0 = none), x, y, camera of the
+# 2nd, x, y; x, y in raw image pixels, 0 at the left/top edge (real files store integers: the containing pixel).
+LIDAR_CAMERA_PROJECTION = "lidar_camera_projection"
+_LCP = "LiDARCameraProjectionComponent"
+LCP_RETURN_VALUES = {r: _col(_LCP, f"range_image_return{r}.values") for r in (1, 2)}
+LCP_RETURN_SHAPE = {r: _col(_LCP, f"range_image_return{r}.shape") for r in (1, 2)}
+
 
 #: Declared Arrow schema of every component this project reads, in Waymo's column order.
 SCHEMAS: dict[str, pa.Schema] = {
@@ -177,6 +185,17 @@ SCHEMAS: dict[str, pa.Schema] = {
             (ST_CAMERA_COUNTS_COUNTS, pa.list_(pa.int32())),
         ]
     ),
+    LIDAR_CAMERA_PROJECTION: pa.schema(
+        [
+            (KEY_SEGMENT, pa.string()),
+            (KEY_TIMESTAMP, pa.int64()),
+            (KEY_LASER, pa.int8()),
+            (LCP_RETURN_VALUES[1], pa.list_(pa.float32())),
+            (LCP_RETURN_SHAPE[1], SHAPE3),
+            (LCP_RETURN_VALUES[2], pa.list_(pa.float32())),
+            (LCP_RETURN_SHAPE[2], SHAPE3),
+        ]
+    ),
 }
 
 #: Components a segment must have for the build; ``lidar_segmentation`` and ``stats`` may be absent.
@@ -184,6 +203,8 @@ REQUIRED_COMPONENTS: tuple[str, ...] = (
     CAMERA_IMAGE, CAMERA_CALIBRATION, LIDAR, LIDAR_CALIBRATION, LIDAR_POSE, VEHICLE_POSE,
 )  # fmt: skip
 OPTIONAL_COMPONENTS: tuple[str, ...] = (LIDAR_SEGMENTATION, STATS)
+#: Optional components that only check the build (absent: the check is not made, and counted).
+CHECK_COMPONENTS: tuple[str, ...] = (LIDAR_CAMERA_PROJECTION,)
 
 
 def component_path(root: str, split: str, component: str, segment: str) -> str:

@@ -738,6 +738,42 @@ class WaymoV2Segment:
             return []
         return f.key_index().timestamps(TOP)
 
+    def lidar_camera_projections(self, timestamps: Sequence[int]) -> dict[int, dict[int, np.ndarray]] | None:
+        """Waymo's own projections of the TOP points into the cameras (``lidar_camera_projection``).
+
+        Read defensively: only the row groups of the wanted frames; values stored as float or integer lists.
+
+        Args:
+            timestamps: frames wanted.
+
+        Returns:
+            ``timestamp_us -> {return (1, 2) -> (H, W, 6) float64}`` for the wanted frames the file has (a return
+            without an image is left out); None when the segment has no such file (the check is not made).
+
+        Raises:
+            InputError: malformed rows (wrong shape or channel count, other segments, duplicates).
+        """
+        f = self._file(ws.LIDAR_CAMERA_PROJECTION)
+        if not f.exists():
+            return None
+        index = f.key_index()
+        wanted = {int(t): index.rows[(int(t), TOP)] for t in timestamps if (int(t), TOP) in index.rows}
+        columns = [*ws.LCP_RETURN_VALUES.values(), *ws.LCP_RETURN_SHAPE.values()]
+        out: dict[int, dict[int, np.ndarray]] = {}
+        for group in sorted({g for g, _ in wanted.values()}):
+            table = f.read_row_group(group, columns)
+            for t, (g, row) in sorted(wanted.items()):
+                if g != group:
+                    continue
+                images = {}
+                for r in (1, 2):
+                    with f.reading(f"frame {t}, return {r}"):
+                        image = _range_image(table, ws.LCP_RETURN_VALUES[r], ws.LCP_RETURN_SHAPE[r], row, 6)
+                    if image is not None:
+                        images[r] = image.astype(np.float64)
+                out[t] = images
+        return out
+
     def lidar_timestamps(self, laser: int = TOP) -> list[int]:
         """Sorted timestamps of the frames whose points :meth:`iter_frames` can read for this laser.
 
@@ -934,7 +970,7 @@ class WaymoV2Segment:
                     }
 
         f = self._file(ws.LIDAR)
-        points, laser_ids, returns, labels = [], [], [], []
+        points, laser_ids, returns, labels, pixels = [], [], [], [], []
         for laser in plan.lasers:
             cal = self.lidar_calibration(laser)
             table, row = self._row(plan, ws.LIDAR, (t, laser))
@@ -969,6 +1005,7 @@ class WaymoV2Segment:
                 points.append(pts)
                 laser_ids.append(np.full(flat.shape[0], laser, np.int8))
                 returns.append(np.full(flat.shape[0], r, np.int8))
+                pixels.append(np.asarray(flat, np.int64))
         if not points:
             return LidarPoints(
                 np.zeros((0, 3)), np.zeros(0, np.int8), np.zeros(0, np.int8), np.zeros(0, np.int8) if labelled else None
@@ -978,6 +1015,7 @@ class WaymoV2Segment:
             laser=np.concatenate(laser_ids),
             return_index=np.concatenate(returns),
             labels=np.concatenate(labels) if labelled else None,
+            pixel_index=np.concatenate(pixels),
         )
 
     def _inclinations(self, cal: LidarCalibration, height: int) -> np.ndarray:

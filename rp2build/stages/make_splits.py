@@ -59,6 +59,33 @@ def _count_skips(markers: dict[tuple[str, str], dict[str, Any]], into: Counter, 
             per_segment.setdefault(key, Counter())[reason] += int(n)
 
 
+def _shutter_and_projection(out: Path, segments: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Per segment (into ``segments``): the shutter model each camera's samples used (build-samples marker) and
+    the ``lidar_camera_projection`` self-check (extract marker). Returns the dataset-level counts."""
+    models: dict[str, Counter] = {}
+    invalid: Counter = Counter()
+    for (_split, seg), info in _markers(out, "build_samples").items():
+        if seg not in segments:
+            continue
+        segments[seg]["shutter"] = info.get("shutter") or {}
+        if info.get("shutter_invalid_assumed_global"):
+            segments[seg]["shutter_invalid_assumed_global"] = info["shutter_invalid_assumed_global"]
+        for cam, per_model in (info.get("shutter") or {}).items():
+            models.setdefault(cam, Counter()).update(per_model)
+        invalid.update(info.get("shutter_invalid_assumed_global") or {})
+    checks: Counter = Counter()
+    for (_split, seg), info in _markers(out, "extract").items():
+        check = info.get("projection_check")
+        if seg in segments and check is not None:
+            segments[seg]["projection_check"] = check
+        checks[(check or {}).get("status", "absent")] += 1
+    return {
+        "shutter_models": {cam: dict(sorted(c.items())) for cam, c in sorted(models.items())},
+        "shutter_invalid_assumed_global": dict(sorted(invalid.items())),
+        "projection_check": dict(sorted(checks.items())),
+    }
+
+
 def run(config: MakeSplitsConfig) -> int:
     """Write the manifests and ``dataset.json`` of ``config.out``; returns 1 when some segment failed."""
     from schemas import SCHEMA_VERSION
@@ -119,6 +146,7 @@ def run(config: MakeSplitsConfig) -> int:
         if seg in segments:
             segments[seg]["skipped"] = dict(sorted(c.items()))
     failed = _failures(out)
+    shutter = _shutter_and_projection(out, segments)
 
     configs = {}
     for stage in (*STAGES, "make_splits"):
@@ -141,6 +169,7 @@ def run(config: MakeSplitsConfig) -> int:
             "segments": {k: dict(sorted(v.items())) for k, v in sorted(segment_counts.items())},
             "skipped": dict(sorted(skipped.items())),
             "failed_segments": len(failed),
+            **shutter,
         },
         "segments": dict(sorted(segments.items())),
         "failed": failed,

@@ -99,6 +99,11 @@ class Report:
             mu, mw = self.sums["unwarped"] / c["rows"], self.sums["warped"] / c["rows"]
             gain = mu / mw if mw > 0 else math.inf
             lines.append(f"  road error: unwarped {mu:.4f}, warped {mw:.4f} (mean over samples), gain {gain:.2f}")
+        if c.get("rolling_shutter_rows") or c.get("projection_checked") or c.get("projection_absent"):
+            lines.append(
+                f"  rolling-shutter samples {c.get('rolling_shutter_rows', 0)}; lidar_camera_projection checked in "
+                f"{c.get('projection_checked', 0)} segment(s), absent in {c.get('projection_absent', 0)}"
+            )
         for check, (value, where) in sorted(self.worst.items()):
             lines.append(f"  worst {check}: {value:.3g} ({where})")
         if self.failures:
@@ -516,6 +521,35 @@ def check_stages(out: Path, report: Report, index: _Index) -> None:
         report.fail(failed.relative_to(out).as_posix(), "stage", message)
 
 
+def check_projection(out: Path, config: VerifyConfig, report: Report) -> None:
+    """The ``lidar_camera_projection`` self-check of every extracted segment (its extract marker): a camera whose
+    median offset from Waymo's projections exceeds ``projection_max_median_px`` fails; segments without the
+    component are counted (``projection_absent``), not failed."""
+    for marker in sorted((out / "extract").glob("*/*/_DONE.json")):
+        where = f"{marker.parent.parent.name}/{marker.parent.name}"
+        try:
+            check = read_json(marker).get("projection_check")
+        except (OSError, ValueError) as exc:
+            report.fail(where, "projection", f"unreadable extract marker: {exc}")
+            continue
+        if not check or check.get("status") != "checked":
+            report.counts["projection_absent"] += 1
+            continue
+        report.counts["projection_checked"] += 1
+        for cam, res in sorted((check.get("cameras") or {}).items()):
+            if "median_px" not in res:
+                report.counts["projection_camera_skipped"] += 1
+                continue
+            median, p95 = float(res["median_px"]), float(res["p95_px"])
+            report.measure("lidar_camera_projection: median offset (px)", median, f"{where} {cam}")
+            report.measure("lidar_camera_projection: p95 offset (px)", p95, f"{where} {cam}")
+            if not median <= config.projection_max_median_px:
+                report.fail(f"{where} {cam}", "projection",
+                            f"capture-time projection of {res.get('points')} TOP points is {median:.3g} px (median; "
+                            f"p95 {p95:.3g} px) from Waymo's lidar_camera_projection (tolerance "
+                            f"{config.projection_max_median_px:g} px): the conventions do not hold on this data")
+
+
 def verify(config: VerifyConfig) -> Report:
     """Run every check on ``config.out``; the report holds the failures (none: the dataset is sound).
 
@@ -541,6 +575,7 @@ def verify(config: VerifyConfig) -> Report:
         report.fail("dataset", "identity", "no sample in any shard")
     check_manifests(out, report, index)
     check_stages(out, report, index)
+    check_projection(out, config, report)
     return report
 
 
