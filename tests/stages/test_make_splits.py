@@ -79,7 +79,7 @@ def test_manifests_and_dataset_json(tmp_path):
         assert sorted(per_scene) == sorted(r["sample_id"] for r in rows)
 
     ds = json.loads((tmp_path / "dataset.json").read_text())
-    assert ds["schema_version"] == 1 and ds["counts"]["samples"] == {"train": {"city": 3, "night": 2},
+    assert ds["schema_version"] == 2 and ds["counts"]["samples"] == {"train": {"city": 3, "night": 2},
                                                                      "val": {"highway": 1}}
     assert ds["counts"]["segments"]["val"] == {"highway": 1, "suburb": 1}
     assert ds["counts"]["skipped"] == {"plane_failed:tilt": 8, "too_little_baseline": 4}
