@@ -276,6 +276,10 @@ class VerifyConfig:
     capture_time_tol_s: float = _f(
         5e-7, "rolling shutter: |time of the raw pixel of a ground-truth point - its stored capture time| (s)"
     )
+    rolling_image_tol: float = _f(
+        0.025, "rolling shutter: warped image against the stored source sampled at the exact road map, mean |diff| "
+        "(the builder samples the raw source: ~0.01 from resampling alone on sharp synthetic textures)"
+    )
     capture_points: int = _f(512, "rolling shutter: ground-truth points per sample checked (identity 6, gamma)")
     projection_max_median_px: float = _f(
         1.0, "lidar_camera_projection self-check: largest median offset (px) of a segment's camera"

@@ -474,3 +474,45 @@ def motion_in_reference_optical(camera: RollingShutterCamera) -> tuple[np.ndarra
     v = Rvo.T @ (rot_ref[0].T @ camera.motion.linear_velocity_mps)
     o = -(Rvo.T @ pvo)
     return w, v, o
+
+
+def _timing_about_reference(direction: int, readout_s: float, raw: Intrinsics) -> ShutterTiming:
+    """A timing whose pixel times are relative to the image's reference time (``t(x) - t_ref``)."""
+    if int(direction) == GLOBAL_SHUTTER:
+        return ShutterTiming.global_shutter(raw.width_px, raw.height_px)
+    base = ShutterTiming(int(direction), 0.0, 0.0, float(readout_s), raw.width_px, raw.height_px)
+    t_ref = reference_time(base, raw.cx + 0.5, raw.cy + 0.5)
+    return ShutterTiming(int(direction), -t_ref, 0.0, float(readout_s) - t_ref, raw.width_px, raw.height_px)
+
+
+def cameras_from_sample(
+    raw: Intrinsics,
+    target_from_source: object,
+    target: tuple[int, float, object, object, object],
+    source: tuple[int, float, object, object, object],
+) -> tuple[RollingShutterCamera, RollingShutterCamera]:
+    """The two cameras of a stored sample, rebuilt from its schema-v2 columns.
+
+    Convention: ``world`` is the target's **reference** ``optical`` frame, and each camera's times are relative to
+    its own reference time (so ``t = 0`` is ``t_ref`` and ``gt_capture_offset_s`` is a time of the target). The
+    vehicle frame of each camera is its reference optical frame moved to the vehicle origin ``o``, so that the
+    motion model reproduces :func:`optical_ref_from_optical_at`.
+
+    Args:
+        raw: raw (distorted) intrinsics of the camera (both images).
+        target_from_source: (4, 4) ``optical_t_from_optical_s`` at the reference times.
+        target, source: per image ``(readout_direction, readout_duration_s, ω, v, o)`` as stored
+            (``angular_velocity_*_radps``, ``linear_velocity_*_mps``, ``vehicle_origin_*_m``).
+    """
+    M = as_array("target_from_source", target_from_source, (4, 4))
+    cams = []
+    for world_from_ref, (direction, readout, w, v, o) in ((np.eye(4), target), (M, source)):
+        o = as_array("vehicle_origin", o, (3,))
+        vehicle_from_optical = np.eye(4)
+        vehicle_from_optical[:3, 3] = -o
+        world_from_vehicle = world_from_ref.copy()
+        world_from_vehicle[:3, 3] = world_from_ref[:3, :3] @ o + world_from_ref[:3, 3]
+        motion = CameraMotion(world_from_vehicle, world_from_ref[:3, :3] @ as_array("linear_velocity", v, (3,)),
+                              as_array("angular_velocity", w, (3,)), vehicle_from_optical)  # fmt: skip
+        cams.append(RollingShutterCamera(raw, _timing_about_reference(direction, readout, raw), motion))
+    return cams[0], cams[1]

@@ -165,8 +165,12 @@ class ShardWriter:
 
 
 def write_shard(path: str | Path, rows: Sequence[Mapping[str, Any]], row_group_mb: float = 64) -> int:
-    """Write ``rows`` (in order) as one shard; returns the number of rows (0: no file written)."""
-    with ShardWriter(path, row_group_mb) as writer:
+    """Write ``rows`` (in order) as one shard; returns the number of rows (0: no file written).
+
+    Rows that carry every schema-v2 column are written as v2 (:data:`schemas.SAMPLE_SCHEMA_V2`), others as v1.
+    """
+    v2 = bool(rows) and all(all(name in row for name in SAMPLE_SCHEMA_V2.names) for row in rows)
+    with ShardWriter(path, row_group_mb, schema=SAMPLE_SCHEMA_V2 if v2 else SAMPLE_SCHEMA) as writer:
         for row in rows:
             writer.add(row)
     return writer.rows

@@ -18,8 +18,10 @@ Checks, each failure named by sample (or shard, manifest) and check:
   subsample of the ground truth (the raw pixel of each stored point, through the camera calibration of
   ``OUT/extract``, has the point's stored capture time, within ``capture_time_tol_s``), and depth and height
   back from gamma with the plane in the camera at each point's capture time (rebuilt from the stored v2 columns;
-  ``gamma_rel_tol``). For those rows identity 4 with the reference plane, identity 2 and the image check against
-  ``H`` do not apply (``GEOMETRY.md``, "Rolling shutter") and are skipped, counted;
+  ``gamma_rel_tol``); identity 7 (:func:`check_rolling_warp`): the exact road map rebuilt from the v2 columns
+  against the stored warped image and ``homography_max_deviation_px``. For those rows identity 4 with the
+  reference plane, identity 2 and the image check against ``H`` do not apply (``GEOMETRY.md``, "Rolling
+  shutter") and are skipped, counted;
 - ``projection``: the ``lidar_camera_projection`` self-check of extract (median offset of the builder's
   capture-time projection of the TOP points from Waymo's, per segment and camera) at most
   ``projection_max_median_px``;
@@ -237,8 +239,11 @@ def check_geometry(row: dict[str, Any], config: VerifyConfig, report: Report, wh
                                                 f"{err[i]:.3g} px from H p_s (tolerance {tol[i]:.3g} px)")
 
 
-def check_images(row: dict[str, Any], config: VerifyConfig, report: Report, where: str) -> None:
-    """Image sizes, and the stored warped source against the stored source warped by the stored ``H``."""
+def check_images(
+    row: dict[str, Any], config: VerifyConfig, report: Report, where: str, raw: Intrinsics | None = None
+) -> None:
+    """Image sizes, and the stored warped source against the stored source warped by the stored ``H`` (under a
+    rolling shutter: by the exact road map, :func:`check_rolling_warp`)."""
     W, Himg = int(row["width"]), int(row["height"])
     imgs = {}
     for name in IMAGE_COLUMNS:
@@ -251,6 +256,8 @@ def check_images(row: dict[str, Any], config: VerifyConfig, report: Report, wher
             report.fail(where, "images", f"{name} is {imgs[name].shape[1]}x{imgs[name].shape[0]}, row says {W}x{Himg}")
             return
     if is_rolling_shutter(row):  # warped by the exact rolling-shutter road map, not by H
+        if raw is not None:
+            check_rolling_warp(row, imgs["image_source"], imgs["image_source_warped"], raw, config, report, where)
         return
     H = _vec(row, "homography", (3, 3))
     rewarped = cv2.warpPerspective(imgs["image_source"], H, (W, Himg), flags=cv2.INTER_LINEAR,
@@ -352,6 +359,64 @@ def check_rolling_shutter(
                                               f"capture time (tolerance {config.capture_time_tol_s:g} s)")
 
 
+def check_rolling_warp(
+    row: dict[str, Any], source: np.ndarray, warped: np.ndarray, raw: Intrinsics, config: VerifyConfig,
+    report: Report, where: str, stride: int = 4,
+) -> None:  # fmt: skip
+    """Identity 7 on a rolling-shutter row, every ``stride``-th stored pixel.
+
+    The exact road map ``q(p)``, rebuilt from the stored v2 columns
+    (:func:`rp2build.geometry.rolling_shutter.cameras_from_sample`), against the stored ``image_source_warped``
+    (the stored source sampled at ``q``: mean |diff| within ``rolling_image_tol``, on road pixels whose ``q`` lies
+    inside the source) and against ``homography_max_deviation_px`` (no sampled road pixel deviates more).
+    """
+    K = _vec(row, "intrinsics", (3, 3))
+    H = _vec(row, "homography", (3, 3))
+    W, Himg = int(row["width"]), int(row["height"])
+    cols = [
+        (int(row[f"readout_direction_{w}"]), float(row[f"readout_duration_{w}_s"]),
+         _vec(row, f"angular_velocity_{w}_radps", (3,)), _vec(row, f"linear_velocity_{w}_mps", (3,)),
+         _vec(row, f"vehicle_origin_{w}_m", (3,)))
+        for w in ("target", "source")
+    ]  # fmt: skip
+    try:
+        tgt, src = rs.cameras_from_sample(raw, _vec(row, "target_from_source", (4, 4)), cols[0], cols[1])
+    except rs.ShutterError as exc:
+        report.fail(where, "rolling_shutter", f"shutter columns: {exc}")
+        return
+    n_t, d_t = _vec(row, "plane_normal_target", (3,)), float(row["camera_height_target_m"])
+    vv, uu = np.mgrid[0:Himg:stride, 0:W:stride].astype(np.float64)
+    uv = np.column_stack([uu.ravel(), vv.ravel()])
+    rm = rs.road_map(tgt, src, K, uv, -n_t, -d_t)  # world = target reference optical: m = -n_t, e = -d_t
+    on = rm.on_road
+    q = rs.raw_to_stored_pixels(raw, K, rm.uv_source_raw_px[on])
+    by_h = apply_homography(np.linalg.inv(H), uv[on])
+    m = 2.0
+    inside = (q[:, 0] >= m) & (q[:, 0] <= W - 1 - m) & (q[:, 1] >= m) & (q[:, 1] <= Himg - 1 - m)
+    inside_h = (by_h[:, 0] >= -0.5) & (by_h[:, 0] <= W - 0.5) & (by_h[:, 1] >= -0.5) & (by_h[:, 1] <= Himg - 0.5)
+    dev = np.linalg.norm(by_h - q, axis=1)
+    sel = inside & inside_h & np.isfinite(dev)
+    if np.any(sel):
+        worst = float(dev[sel].max())
+        stored = float(row["homography_max_deviation_px"])
+        report.measure("rolling shutter: sampled H deviation - stored (px)", worst - stored, where)
+        if worst > stored + 1e-3:
+            report.fail(where, "rolling_shutter", f"H deviates {worst:.3g} px from the exact road map, more than the "
+                                                  f"stored homography_max_deviation_px {stored:.3g}")
+    if not np.any(inside):
+        return
+    mx = q[inside, 0].astype(np.float32).reshape(1, -1)
+    my = q[inside, 1].astype(np.float32).reshape(1, -1)
+    resampled = cv2.remap(source, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)[0]
+    pix = uv[on][inside].astype(np.int64)
+    stored_px = warped[pix[:, 1], pix[:, 0]]
+    diff = float(np.mean(np.abs(resampled.astype(np.float32) - stored_px.astype(np.float32)))) / 255
+    report.measure("rolling shutter: warped image vs source at q(p) (mean |diff|)", diff, where)
+    if not diff <= config.rolling_image_tol:
+        report.fail(where, "images", f"image_source_warped differs from image_source sampled at the exact road "
+                                     f"map: mean |diff| {diff:.4f} (tolerance {config.rolling_image_tol:g})")
+
+
 def _check_row(
     row: dict[str, Any], split: str, segment: str, config: VerifyConfig, report: Report,
     cameras: dict[int, Intrinsics] | None = None,
@@ -384,7 +449,7 @@ def _check_row(
             report.fail(sid, "warp", f"road_error_warped {ew:.4f} > road_error_unwarped {eu:.4f} + "
                                      f"{config.warp_sample_tol:g}: the homography does not align the road")
     if config.check_images:
-        check_images(row, config, report, sid)
+        check_images(row, config, report, sid, (cameras or {}).get(cam))
     try:
         check_rolling_shutter(row, (cameras or {}).get(cam), config, report, sid)
     except Rp2Error as exc:

@@ -216,3 +216,39 @@ def test_reference_motion_rebuilds_the_camera():
         rel = invert_rigid(ref) @ at[i]
         np.testing.assert_allclose(A[i], rel[:3, :3], atol=1e-12)
         np.testing.assert_allclose(b[i], rel[:3, 3], atol=1e-9)
+
+
+@pytest.mark.parametrize("direction", (rs.LEFT_TO_RIGHT, rs.BOTTOM_TO_TOP))
+def test_cameras_from_sample_columns_rebuild_the_pair(direction):
+    """The stored v2 columns (reference-frame velocities, origins, timing) rebuild both cameras: the road map and
+    the capture of points agree with those of the original cameras."""
+    rng = np.random.default_rng(40 + direction)
+    tgt = random_camera(rng, direction, speed=20.0)
+    m = tgt.motion
+    rot, pos = m.world_from_vehicle_at(-0.1)
+    src = rs.RollingShutterCamera(tgt.intrinsics, tgt.timing, rs.CameraMotion(
+        make_transform(rot[0], pos[0]), m.linear_velocity_mps, m.angular_velocity_radps + [0, 0, 0.05],
+        m.vehicle_from_optical))  # fmt: skip
+    ref_t, ref_s = tgt.reference_world_from_optical(), src.reference_world_from_optical()
+    M = invert_rigid(ref_t) @ ref_s
+    cols = [(c.timing.direction, c.timing.readout_s, *rs.motion_in_reference_optical(c)) for c in (tgt, src)]
+    st, ss = rs.cameras_from_sample(tgt.intrinsics, M, cols[0], cols[1])
+    X = points_in_view(rng, tgt, 500)
+    cap = rs.solve_capture(tgt, X)
+    cap2 = rs.solve_capture(st, transform_points(invert_rigid(ref_t), X))
+    ok = cap.converged & cap2.converged
+    assert ok.mean() > 0.99
+    np.testing.assert_allclose(cap2.time_s[ok], cap.time_s[ok] - tgt.reference_time_s, atol=2e-7)
+    np.testing.assert_allclose(cap2.uv_raw_px[ok], cap.uv_raw_px[ok], atol=1e-4)
+    # Road map in the sample's frame equals the original one.
+    R0, p0 = m.world_from_vehicle[:3, :3], m.world_from_vehicle[:3, 3]
+    normal, offset = R0[:, 2], float(R0[:, 2] @ p0)
+    stored = tgt.intrinsics.undistorted().cropped(0, 256, 1920, 1024).resized(960, 512)
+    vv, uu = np.mgrid[256:512:9, 0:960:9].astype(np.float64)
+    uv = np.column_stack([uu.ravel(), vv.ravel()])
+    a = rs.road_map(tgt, src, stored.K, uv, normal, offset)
+    n_ref = ref_t[:3, :3].T @ normal
+    b = rs.road_map(st, ss, stored.K, uv, n_ref, offset - normal @ ref_t[:3, 3])
+    both = a.on_road & b.on_road
+    assert both.mean() > 0.9
+    np.testing.assert_allclose(b.uv_source_raw_px[both], a.uv_source_raw_px[both], atol=1e-4)

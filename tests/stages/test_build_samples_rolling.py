@@ -79,12 +79,15 @@ def test_rolling_shutter_build_obeys_the_model_and_verify_passes(rolling_out):
         assert set(np.unique(row["gt_return"]).tolist()) <= {1, 2}
         # Under rolling shutter one H deviates from the exact road map (the synthetic car drives at ~10 m/s).
         assert 0.05 < row["homography_max_deviation_px"] < 50.0
-    report = verify.verify(VerifyConfig(out=str(rolling_out), check_images=False))
+    report = verify.verify(VerifyConfig(out=str(rolling_out)))
+    print(report.text(rolling_out))
     assert report.counts["rolling_shutter_rows"] == len(rows)
     worst = report.worst
     assert worst["rolling shutter: raw pixel time - capture time (s)"][0] < 5e-7
     assert worst["rolling shutter: gamma -> depth, capture-time plane (relative)"][0] < 1e-5
-    assert not [f for f in report.failures if f[1] in ("rolling_shutter", "gamma", "plane", "homography")]
+    assert worst["rolling shutter: sampled H deviation - stored (px)"][0] <= 1e-3
+    assert worst["rolling shutter: warped image vs source at q(p) (mean |diff|)"][0] < 0.02
+    assert not [f for f in report.failures if f[1] in ("rolling_shutter", "gamma", "plane", "homography", "images")]
     marker = read_json(rolling_out / "build_samples" / "training" / shards(rolling_out)[0].stem / MARKER)
     assert marker["shutter"] == {"FRONT": {"rolling_shutter:LEFT_TO_RIGHT": marker["rows"]}}
 
@@ -148,3 +151,29 @@ def test_bad_shutter_parameters(synth_root, tmp_path_factory, kw, match):
     assert build_samples.run(build_config(out, shutter="global")) == 0
     marker = read_json(out / "build_samples" / "training" / shards(out)[0].stem / MARKER)
     assert sum(marker["shutter_invalid_assumed_global"].values()) > 0
+
+
+@pytest.mark.parametrize(
+    ("column", "delta", "check"),
+    [
+        ("gt_capture_offset_s", 2e-6, "raw pixel read"),  # identity 6
+        ("gt_depth_m", None, "capture-time plane"),  # identity 4 with the capture-time plane
+        ("homography_max_deviation_px", -0.5, "more than the stored homography_max_deviation_px"),
+    ],
+)
+def test_verify_catches_a_broken_rolling_shutter_sample(rolling_out, tmp_path, column, delta, check):
+    from tests.stages.samples_helpers import rewrite_shard
+
+    out = copy_out(rolling_out, tmp_path / "out")
+
+    def change(rows):
+        row = rows[0]
+        if column == "gt_depth_m":  # depths as if at the reference time: off by the readout's motion
+            row[column] = np.asarray(row[column]) * 1.001
+        else:
+            row[column] = np.asarray(row[column]) + delta
+        return rows
+
+    rewrite_shard(shards(out)[0], change)
+    report = verify.verify(VerifyConfig(out=str(out)))
+    assert any(check in msg for _, c, msg in report.failures if c == "rolling_shutter"), report.text(out)
