@@ -196,6 +196,34 @@ def exp_so3(rotvec: object) -> np.ndarray:
     return out[0] if single else out
 
 
+def _mat_vec(R: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``X @ R.T`` for (N, 3) ``X`` and one (3, 3) ``R``, elementwise (far cheaper than a matrix product on
+    (N, 3) arrays, and exact whatever the thread count)."""
+    x, y, z = X[:, 0], X[:, 1], X[:, 2]
+    out = np.empty((X.shape[0], 3))
+    for i in range(3):
+        out[:, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z
+    return out
+
+
+def rotate(rotvec: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """``Exp([a]x) z`` for rotation vectors ``a`` and vectors ``z``, each (N, 3) (or (3,), broadcast), without
+    forming matrices: ``z + s1 (a × z) + s2 (a × (a × z))``; a zero vector leaves ``z`` exactly unchanged."""
+    a = np.broadcast_to(np.asarray(rotvec, np.float64), np.broadcast_shapes(np.shape(rotvec), np.shape(vectors)))
+    z = np.broadcast_to(np.asarray(vectors, np.float64), a.shape)
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    theta2 = ax * ax + ay * ay + az * az
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s1 = np.where(small, 1.0 - theta2 / 6.0, np.sin(theta) / np.where(small, 1.0, theta))
+        s2 = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(theta)) / np.where(small, 1.0, theta2))
+    zx, zy, zz = z[..., 0], z[..., 1], z[..., 2]
+    cx, cy, cz = ay * zz - az * zy, az * zx - ax * zz, ax * zy - ay * zx
+    dx, dy, dz = ay * cz - az * cy, az * cx - ax * cz, ax * cy - ay * cx
+    return np.stack([zx + s1 * cx + s2 * dx, zy + s1 * cy + s2 * dy, zz + s1 * cz + s2 * dz], axis=-1)
+
+
 @dataclass(frozen=True)
 class CameraMotion:
     """The camera of one image at any time (constant velocities over the readout).
@@ -243,10 +271,32 @@ class CameraMotion:
     def optical_points_at(self, points_world: object, t_s: object) -> np.ndarray:
         """Points ``X_w`` (N, 3) seen from the camera at their own times ``t_s`` (N,): (N, 3) ``optical``."""
         pts = as_array("points_world", points_world, (None, 3), finite=False)
-        t = np.broadcast_to(np.asarray(t_s, np.float64), (pts.shape[0],))
-        w2o = self.world_from_optical_at(t)
-        rel = pts - w2o[:, :3, 3]
-        return np.einsum("nji,nj->ni", w2o[:, :3, :3], rel)  # R_woᵀ (X - c)
+        return self._optical_from_vehicle0(self._vehicle0_points(pts), t_s)
+
+    def _vehicle0_points(self, points_world: np.ndarray) -> np.ndarray:
+        """(N, 3) points in the vehicle frame at ``pose_timestamp``: ``R0ᵀ (X - p0)``."""
+        R0, p0 = self.world_from_vehicle[:3, :3], self.world_from_vehicle[:3, 3]
+        return _mat_vec(R0.T, points_world - p0)
+
+    def _optical_from_vehicle0(self, points_vehicle0: np.ndarray, t_s: object) -> np.ndarray:
+        """(N, 3) ``optical`` at times ``t_s`` of points given in the vehicle frame at ``pose_timestamp``:
+        ``R_voᵀ (Exp(-t [w]x) (Y - t R0ᵀ v) - p_vo)``."""
+        t = np.broadcast_to(np.asarray(t_s, np.float64), (points_vehicle0.shape[0],))[:, None]
+        v_vehicle = self.world_from_vehicle[:3, :3].T @ self.linear_velocity_mps
+        moved = rotate(-t * self.angular_velocity_radps, points_vehicle0 - t * v_vehicle)
+        Rvo, pvo = self.vehicle_from_optical[:3, :3], self.vehicle_from_optical[:3, 3]
+        return _mat_vec(Rvo.T, moved - pvo)
+
+    def rays_at(self, directions_optical: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera centres and ray directions in ``world`` at times ``t_s`` (N,), for (N, 3) ``optical``
+        directions: ``(centres, directions)``, each (N, 3)."""
+        t = np.asarray(t_s, np.float64)[:, None]
+        R0, p0 = self.world_from_vehicle[:3, :3], self.world_from_vehicle[:3, 3]
+        Rvo, pvo = self.vehicle_from_optical[:3, :3], self.vehicle_from_optical[:3, 3]
+        a = t * self.angular_velocity_radps
+        centres = _mat_vec(R0, rotate(a, np.broadcast_to(pvo, a.shape))) + p0 + t * self.linear_velocity_mps
+        dirs = _mat_vec(R0, rotate(a, _mat_vec(Rvo, directions_optical)))
+        return centres, dirs
 
 
 @dataclass(frozen=True)
@@ -327,10 +377,11 @@ def solve_capture(
     X = np.full((n, 3), np.nan)
     converged = np.zeros(n, dtype=bool)
     active = np.flatnonzero(np.isfinite(pts).all(axis=1))
+    Y = camera.motion._vehicle0_points(pts)
     for _ in range(max(1, int(max_iterations))):
         if active.size == 0:
             break
-        Xa = camera.motion.optical_points_at(pts[active], t[active])
+        Xa = camera.motion._optical_from_vehicle0(Y[active], t[active])
         front = Xa[:, 2] > MIN_DEPTH_M
         X[active] = Xa
         active, Xa = active[front], Xa[front]
@@ -426,9 +477,7 @@ def road_map(
     raw_t = stored_to_raw_pixels(target.intrinsics, K_stored, uv)
     t_t = target.time_of_raw_pixels(raw_t)
     xy = normalize_pixels(K_stored, uv)
-    w2o = target.motion.world_from_optical_at(t_t)
-    rays = np.einsum("nij,nj->ni", w2o[:, :3, :3], np.column_stack([xy, np.ones(xy.shape[0])]))
-    centres = w2o[:, :3, 3]
+    centres, rays = target.motion.rays_at(np.column_stack([xy, np.ones(xy.shape[0])]), t_t)
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (float(plane_offset_m) - centres @ m) / (rays @ m)
     ahead = np.isfinite(s) & (s > 0.0)
