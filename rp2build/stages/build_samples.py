@@ -3,17 +3,28 @@
 For each extracted segment (one unit of work, marker ``OUT/build_samples/<split>/<segment>/_DONE.json``) and
 each planned pair ``(camera, target t, source s)`` of its ``segment.json``, in order of ``(t, camera)``:
 
-1. decode both JPEGs; undistort, crop and resize in one ``cv2.remap`` with the configured filter (maps built once
-   per camera; the area filter alone needs a ``cv2.resize`` after the remap); the stored ``K`` is
-   ``raw.undistorted().cropped(...).resized(...)``. A frame that is the source of one pair and the target of the
-   next (``s = t - 1``) is decoded, resampled and encoded once for both;
-2. ``target_from_source`` from the camera-time poses, as a relative transform (the world offset of a real
-   segment, ~15 km, cancels before any rounding);
+1. decode both JPEGs (:func:`_raw_image`); undistort, crop and resize in one ``cv2.remap`` with the configured
+   filter (maps built once per camera; the area filter alone needs a ``cv2.resize`` after the remap); the stored
+   ``K`` is ``raw.undistorted().cropped(...).resized(...)``. A frame that is the source of one pair and the target
+   of the next (``s = t - 1``) is decoded, resampled and encoded once for both;
+2. each image's camera at any time (:mod:`rp2build.geometry.rolling_shutter`: the image pose, its velocities
+   and the readout timing the data declares; ``[build_samples] shutter = "global"`` assumes a global shutter);
+   ``target_from_source`` from the two **reference** poses (at the time of the principal-point column), as a
+   relative transform (world positions are taken relative to the target camera, so the ~15 km world offset of a
+   real segment cancels before any rounding);
 3. the road plane of the target frame (fitted, or the ``prior``: the ground ``z = 0`` of the target frame's
-   ``vehicle`` frame) in both cameras, the road homography ``H`` and the warped source;
-4. the sparse ground truth from the target frame's LiDAR: z-buffered projection, a visibility test against
-   points the LiDAR sees but the camera cannot (:func:`visible_points`), depth, height, gamma, label;
+   ``vehicle`` frame) in both reference cameras, the road homography ``H``, and the warped source: under a
+   rolling shutter by the exact road map (one ``cv2.remap`` of the raw source, ``H`` only where the ray misses
+   the road), else by ``H``; the largest deviation of ``H`` from the exact map is stored;
+4. the sparse ground truth from the target frame's LiDAR: each point at its capture time ``t*`` (the raw pixel
+   that shows it), z-buffered, the visibility test against points the LiDAR sees but the camera cannot
+   (:func:`rp2build.geometry.ground_truth.visible_points`), depth in the camera at ``t*``, height above the world
+   plane, gamma, label, return, ``t*`` minus the reference time;
 5. QA: mean grey difference between target and source on road ground-truth pixels, unwarped and warped.
+
+Invalid shutter parameters (unknown direction, negative or non-finite readout, trigger after readout-done) stop
+the segment with an error naming segment, camera, frame and value, unless ``shutter = "global"`` (then counted in
+the marker, ``shutter_invalid_assumed_global``). The marker also counts the shutter model of each camera.
 
 Expected gaps are skipped and counted per reason in the marker (``plane_failed:<reason>``, ``no_lidar``,
 ``no_road_points``, ``invalid_pose``); the plan's own skips stay in ``plan_skipped`` (``make-splits`` already
@@ -863,6 +874,7 @@ class _SegmentBuilder:
                 "depth_m": _dense(gt, gt.depth_m, W, Himg),
                 "height_m": _dense(gt, gt.height_m, W, Himg),
                 "gamma": _dense(gt, gt.gamma, W, Himg),
+                "capture_offset_s": _dense(gt, gt_offset, W, Himg),
                 "label": _dense_label(gt, W, Himg),
                 "image_target": cv2.cvtColor(img_t, cv2.COLOR_BGR2RGB),
                 "image_source": cv2.cvtColor(img_s, cv2.COLOR_BGR2RGB),

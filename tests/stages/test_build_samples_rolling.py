@@ -13,12 +13,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from rp2build.config import VerifyConfig
+from rp2build.config import MakeSplitsConfig, VerifyConfig
 from rp2build.errors import InputError
 from rp2build.geometry import rolling_shutter as rs
 from rp2build.io.atomic import MARKER, read_json
 from rp2build.io.samples import iter_sample_rows
-from rp2build.stages import build_samples, verify
+from rp2build.stages import build_samples, make_splits, verify
 from tests.stages.samples_helpers import build_config, built, copy_out, shards, staged
 
 SHUTTER, READOUT, TRIGGER_BEFORE_POSE = 0.00256, 0.04395, 0.0254
@@ -90,6 +90,18 @@ def test_rolling_shutter_build_obeys_the_model_and_verify_passes(rolling_out):
     assert not [f for f in report.failures if f[1] in ("rolling_shutter", "gamma", "plane", "homography", "images")]
     marker = read_json(rolling_out / "build_samples" / "training" / shards(rolling_out)[0].stem / MARKER)
     assert marker["shutter"] == {"FRONT": {"rolling_shutter:LEFT_TO_RIGHT": marker["rows"]}}
+
+
+def test_dataset_json_says_which_shutter_model(rolling_out, tmp_path):
+    out = copy_out(rolling_out, tmp_path / "out")
+    assert make_splits.run(MakeSplitsConfig(out=str(out))) == 0
+    ds = read_json(out / "dataset.json")
+    assert ds["schema_version"] == 2
+    n = ds["counts"]["samples_total"]
+    assert ds["counts"]["shutter_models"] == {"FRONT": {"rolling_shutter:LEFT_TO_RIGHT": n}}
+    assert ds["counts"]["projection_check"] == {"absent": 2}  # the fixtures have no lidar_camera_projection
+    for seg in ds["segments"].values():
+        assert set(seg["shutter"]) == {"FRONT"} and seg["projection_check"]["status"] == "absent"
 
 
 def test_rolling_shutter_moves_the_ground_truth(rolling_out, synth_root, tmp_path_factory):
