@@ -170,6 +170,9 @@ class ExtractConfig:
     visibility_margin_px: float = _f(
         16.0, "keep LiDAR points projecting up to this far outside a planned camera's raw image (pixels)"
     )
+    projection_check_frames: int = _f(
+        3, "lidar_camera_projection self-check: planned target frames per segment compared (0: no check)"
+    )
     sampling: SamplingConfig = field(default_factory=SamplingConfig, metadata={"help": "the pair plan"})
     execution: ExecutionConfig = field(
         default_factory=ExecutionConfig, metadata={"help": "where the segments run", "runtime": True}
@@ -226,6 +229,9 @@ class BuildSamplesConfig:
     interpolation: Literal["lanczos", "linear", "area"] = _f("lanczos", "resampling filter of the resize")
     image_format: Literal["png", "jpeg"] = _f("png", "encoding of the stored images (png is lossless)")
     plane: Literal["lidar", "prior"] = _f("lidar", "lidar: fitted road plane; prior: camera mounting only, no LiDAR")
+    shutter: Literal["auto", "global"] = _f(
+        "auto", "auto: the shutter model each image declares (rolling shutter); global: assume a global shutter"
+    )
     npz: bool = _f(False, "also write one .npz per sample with dense float32 maps (NaN where no ground truth)")
     row_group_mb: int = _f(64, "target size of a Parquet row group (MB)")
     visibility_window_px: int = _f(
@@ -271,6 +277,17 @@ class VerifyConfig:
     flow_tol_px: float = _f(1e-3, "residual flow: |p_t + u_res(gamma) - H p_s| max over ground-truth points (px)")
     image_tol: float = _f(0.01, "stored warped image against the source warped by the stored H: mean |diff| (0..1)")
     check_images: bool = _f(True, "decode the images: sizes, and the warped image against the stored H")
+    capture_time_tol_s: float = _f(
+        5e-7, "rolling shutter: |time of the raw pixel of a ground-truth point - its stored capture time| (s)"
+    )
+    rolling_image_tol: float = _f(
+        0.025, "rolling shutter: warped image against the stored source sampled at the exact road map, mean |diff| "
+        "(the builder samples the raw source: ~0.01 from resampling alone on sharp synthetic textures)"
+    )
+    capture_points: int = _f(512, "rolling shutter: ground-truth points per sample checked (identity 6, gamma)")
+    projection_max_median_px: float = _f(
+        1.0, "lidar_camera_projection self-check: largest median offset (px) of a segment's camera"
+    )
     max_failures: int = _f(20, "print at most this many failures (all are counted)")
 
 

@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 
 from rp2build.errors import SchemaError, ShapeError
 from rp2build.io.atomic import atomic_path
-from schemas import SAMPLE_SCHEMA, validate_table
+from schemas import SAMPLE_SCHEMA, SAMPLE_SCHEMA_V2, validate_table, validate_table_v2
 
 #: Columns holding encoded images: uncompressed, no dictionary, no statistics.
 IMAGE_COLUMNS: tuple[str, ...] = ("image_target", "image_source", "image_source_warped")
@@ -64,6 +64,8 @@ def rows_to_table(rows: Sequence[Mapping[str, Any]], schema: pa.Schema = SAMPLE_
     table = pa.Table.from_arrays(arrays, schema=schema)
     if schema is SAMPLE_SCHEMA:
         validate_table(table)
+    elif schema is SAMPLE_SCHEMA_V2:
+        validate_table_v2(table)
     return table
 
 
@@ -163,8 +165,12 @@ class ShardWriter:
 
 
 def write_shard(path: str | Path, rows: Sequence[Mapping[str, Any]], row_group_mb: float = 64) -> int:
-    """Write ``rows`` (in order) as one shard; returns the number of rows (0: no file written)."""
-    with ShardWriter(path, row_group_mb) as writer:
+    """Write ``rows`` (in order) as one shard; returns the number of rows (0: no file written).
+
+    Rows that carry every schema-v2 column are written as v2 (:data:`schemas.SAMPLE_SCHEMA_V2`), others as v1.
+    """
+    v2 = bool(rows) and all(all(name in row for name in SAMPLE_SCHEMA_V2.names) for row in rows)
+    with ShardWriter(path, row_group_mb, schema=SAMPLE_SCHEMA_V2 if v2 else SAMPLE_SCHEMA) as writer:
         for row in rows:
             writer.add(row)
     return writer.rows

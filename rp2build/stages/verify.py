@@ -14,6 +14,17 @@ Checks, each failure named by sample (or shard, manifest) and check:
 - ``warp``: ``road_error_warped`` below ``road_error_unwarped`` (per sample with a tolerance, and their means over
   the dataset by ``min_warp_gain``); ``images``: sizes, and the stored warped image equals the stored source
   warped by the stored ``H``;
+- ``rolling_shutter`` (schema-v2 rows whose images have a readout, :func:`check_rolling_shutter`): identity 6 on a
+  subsample of the ground truth (the raw pixel of each stored point, through the camera calibration of
+  ``OUT/extract``, has the point's stored capture time, within ``capture_time_tol_s``), and depth and height
+  back from gamma with the plane in the camera at each point's capture time (rebuilt from the stored v2 columns;
+  ``gamma_rel_tol``); identity 7 (:func:`check_rolling_warp`): the exact road map rebuilt from the v2 columns
+  against the stored warped image and ``homography_max_deviation_px``. For those rows identity 4 with the
+  reference plane, identity 2 and the image check against ``H`` do not apply (``GEOMETRY.md``, "Rolling
+  shutter") and are skipped, counted;
+- ``projection``: the ``lidar_camera_projection`` self-check of extract (median offset of the builder's
+  capture-time projection of the TOP points from Waymo's, per segment and camera) at most
+  ``projection_max_median_px``;
 - ``manifest``: each line of ``OUT/splits/*.jsonl`` points to a real row with that ``sample_id``; every sample of
   ``train`` / ``val`` is in exactly one ``<name>_<scene>`` manifest (that of its scene), and every row of a split is
   in its manifest;
@@ -36,7 +47,8 @@ import numpy as np
 
 from rp2build.config import VerifyConfig
 from rp2build.errors import Rp2Error, SchemaError, StageError
-from rp2build.geometry.camera import project, unproject
+from rp2build.geometry import rolling_shutter as rs
+from rp2build.geometry.camera import Intrinsics, project, unproject
 from rp2build.geometry.checks import as_camera_matrix
 from rp2build.geometry.frames import check_rigid
 from rp2build.geometry.parallax import apply_homography, depth_height_from_gamma, residual_flow
@@ -89,6 +101,11 @@ class Report:
             mu, mw = self.sums["unwarped"] / c["rows"], self.sums["warped"] / c["rows"]
             gain = mu / mw if mw > 0 else math.inf
             lines.append(f"  road error: unwarped {mu:.4f}, warped {mw:.4f} (mean over samples), gain {gain:.2f}")
+        if c.get("rolling_shutter_rows") or c.get("projection_checked") or c.get("projection_absent"):
+            lines.append(
+                f"  rolling-shutter samples {c.get('rolling_shutter_rows', 0)}; lidar_camera_projection checked in "
+                f"{c.get('projection_checked', 0)} segment(s), absent in {c.get('projection_absent', 0)}"
+            )
         for check, (value, where) in sorted(self.worst.items()):
             lines.append(f"  worst {check}: {value:.3g} ({where})")
         if self.failures:
@@ -189,8 +206,12 @@ def check_geometry(row: dict[str, Any], config: VerifyConfig, report: Report, wh
     if label.min() < 0 or label.max() > max(SEMANTIC_CLASSES):
         report.fail(where, "gamma", f"gt_label outside 0..{max(SEMANTIC_CLASSES)}")
 
-    # Identity 4: depth and height back from gamma.
     pts = np.column_stack([u, v])
+    if is_rolling_shutter(row):  # identities 4 (capture-time plane) and 6: check_rolling_shutter
+        report.counts["rolling_shutter_rows"] += 1
+        return
+
+    # Identity 4: depth and height back from gamma.
     z2, h2 = depth_height_from_gamma(pts, gamma, K, n_t, d_t)
     depth_err = float(np.max(np.abs(z2 - depth) / depth))
     height_err = float(np.max(np.abs(h2 - height) / depth))
@@ -218,8 +239,11 @@ def check_geometry(row: dict[str, Any], config: VerifyConfig, report: Report, wh
                                                 f"{err[i]:.3g} px from H p_s (tolerance {tol[i]:.3g} px)")
 
 
-def check_images(row: dict[str, Any], config: VerifyConfig, report: Report, where: str) -> None:
-    """Image sizes, and the stored warped source against the stored source warped by the stored ``H``."""
+def check_images(
+    row: dict[str, Any], config: VerifyConfig, report: Report, where: str, raw: Intrinsics | None = None
+) -> None:
+    """Image sizes, and the stored warped source against the stored source warped by the stored ``H`` (under a
+    rolling shutter: by the exact road map, :func:`check_rolling_warp`)."""
     W, Himg = int(row["width"]), int(row["height"])
     imgs = {}
     for name in IMAGE_COLUMNS:
@@ -231,6 +255,10 @@ def check_images(row: dict[str, Any], config: VerifyConfig, report: Report, wher
         if imgs[name].shape[:2] != (Himg, W):
             report.fail(where, "images", f"{name} is {imgs[name].shape[1]}x{imgs[name].shape[0]}, row says {W}x{Himg}")
             return
+    if is_rolling_shutter(row):  # warped by the exact rolling-shutter road map, not by H
+        if raw is not None:
+            check_rolling_warp(row, imgs["image_source"], imgs["image_source_warped"], raw, config, report, where)
+        return
     H = _vec(row, "homography", (3, 3))
     rewarped = cv2.warpPerspective(imgs["image_source"], H, (W, Himg), flags=cv2.INTER_LINEAR,
                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -241,7 +269,158 @@ def check_images(row: dict[str, Any], config: VerifyConfig, report: Report, wher
                                      f"mean |diff| {diff:.4f} (tolerance {config.image_tol:g})")
 
 
-def _check_row(row: dict[str, Any], split: str, segment: str, config: VerifyConfig, report: Report) -> str:
+def is_rolling_shutter(row: dict[str, Any]) -> bool:
+    """A schema-v2 row whose target or source image was read out over a non-zero time."""
+    return float(row.get("readout_duration_target_s") or 0.0) > 0.0 or float(
+        row.get("readout_duration_source_s") or 0.0
+    ) > 0.0
+
+
+def camera_calibrations(out: Path, split: str, segment: str) -> dict[int, Intrinsics]:
+    """Raw intrinsics of every camera of an extracted segment (``OUT/extract/<split>/<segment>/segment.json``);
+    {} when the segment has no extract output."""
+    path = out / "extract" / split / segment / "segment.json"
+    if not path.is_file():
+        return {}
+    cams = read_json(path).get("cameras") or {}
+    out_cams = {}
+    for key, c in cams.items():
+        out_cams[int(key)] = Intrinsics.from_waymo(
+            float(c["f_u_px"]), float(c["f_v_px"]), float(c["c_u_px"]), float(c["c_v_px"]),
+            np.asarray(c["distortion"], dtype=np.float64), int(c["width_px"]), int(c["height_px"]),
+        )  # fmt: skip
+    return out_cams
+
+
+def check_rolling_shutter(
+    row: dict[str, Any], raw: Intrinsics | None, config: VerifyConfig, report: Report, where: str
+) -> None:
+    """Identities 6 and 4 (capture-time plane) of a rolling-shutter row, on a subsample of its ground truth.
+
+    Rebuilds, from the stored v2 columns, the target camera at each point's capture time
+    ``t* = reference_time_target_s + gt_capture_offset_s``: ``X_ref = A X + b`` with ``A = Exp(Δ ω)``,
+    ``b = o - A o + Δ v``. Identity 6: the raw pixel of the stored point (``K_raw distort(K⁻¹ p)``, the
+    calibration of ``OUT/extract``) has the time ``t*`` (tolerance ``capture_time_tol_s``). Identity 4: depth and
+    height back from gamma with the plane at ``t*`` (``n* = Aᵀ n_t``, ``d* = d_t - n_t · b``) match the stored
+    ones (``gamma_rel_tol``, relative to depth).
+    """
+    if not is_rolling_shutter(row):
+        return
+    u, v = np.asarray(row["gt_u_px"], np.float64), np.asarray(row["gt_v_px"], np.float64)
+    depth, height = np.asarray(row["gt_depth_m"], np.float64), np.asarray(row["gt_height_m"], np.float64)
+    gamma, offset = np.asarray(row["gt_gamma"], np.float64), np.asarray(row["gt_capture_offset_s"], np.float64)
+    n = u.shape[0]
+    if offset.shape != (n,):
+        report.fail(where, "rolling_shutter", f"gt_capture_offset_s has {offset.shape[0]} values for {n} points")
+        return
+    if n == 0:
+        return
+    rng = np.random.default_rng(int(row["timestamp_target_us"]) % (2**32))
+    sel = np.sort(rng.choice(n, size=min(n, int(config.capture_points)), replace=False))
+    K = _vec(row, "intrinsics", (3, 3))
+    pts = np.column_stack([u[sel], v[sel]])
+    # Identity 4 with the plane in the camera at each point's capture time.
+    A, b = rs.optical_ref_from_optical_at(
+        _vec(row, "angular_velocity_target_radps", (3,)), _vec(row, "linear_velocity_target_mps", (3,)),
+        _vec(row, "vehicle_origin_target_m", (3,)), offset[sel],
+    )  # fmt: skip
+    n_t, d_t = _vec(row, "plane_normal_target", (3,)), float(row["camera_height_target_m"])
+    n_star = np.einsum("nji,j->ni", A, n_t)  # Aᵀ n_t
+    d_star = d_t - b @ n_t
+    rays = np.column_stack([pts, np.ones(len(sel))]) @ np.linalg.inv(K).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z2 = d_star / (gamma[sel] + np.einsum("ni,ni->n", n_star, rays))
+    h2 = gamma[sel] * z2
+    depth_err = float(np.max(np.abs(z2 - depth[sel]) / depth[sel]))
+    height_err = float(np.max(np.abs(h2 - height[sel]) / depth[sel]))
+    report.measure("rolling shutter: gamma -> depth, capture-time plane (relative)", depth_err, where)
+    report.measure("rolling shutter: gamma -> height, capture-time plane (relative to depth)", height_err, where)
+    if not (depth_err <= config.gamma_rel_tol and height_err <= config.gamma_rel_tol):
+        report.fail(where, "rolling_shutter", f"depth/height back from gamma with the capture-time plane differ by "
+                                              f"{depth_err:.3g} / {height_err:.3g} (relative to depth; tolerance "
+                                              f"{config.gamma_rel_tol:g})")  # fmt: skip
+    # Identity 6: the raw pixel of the stored point is read at its capture time.
+    if raw is None:
+        report.counts["rolling_shutter_no_calibration"] += 1
+        return
+    direction, readout = int(row["readout_direction_target"]), float(row["readout_duration_target_s"])
+    try:
+        timing = rs.ShutterTiming(direction, 0.0, 0.0, readout, raw.width_px, raw.height_px)
+    except rs.ShutterError as exc:
+        report.fail(where, "rolling_shutter", f"target shutter columns: {exc}")
+        return
+    raw_px = rs.stored_to_raw_pixels(raw, K, pts)
+    t_ref = rs.reference_time(timing, raw.cx + 0.5, raw.cy + 0.5)
+    predicted = rs.pixel_time(timing, raw_px[:, 0] + 0.5, raw_px[:, 1] + 0.5) - t_ref
+    err = float(np.max(np.abs(predicted - offset[sel])))
+    report.measure("rolling shutter: raw pixel time - capture time (s)", err, where)
+    if not err <= config.capture_time_tol_s:
+        report.fail(where, "rolling_shutter", f"a ground-truth point lies on a raw pixel read {err:.3g} s from its "
+                                              f"capture time (tolerance {config.capture_time_tol_s:g} s)")
+
+
+def check_rolling_warp(
+    row: dict[str, Any], source: np.ndarray, warped: np.ndarray, raw: Intrinsics, config: VerifyConfig,
+    report: Report, where: str, stride: int = 4,
+) -> None:  # fmt: skip
+    """Identity 7 on a rolling-shutter row, every ``stride``-th stored pixel.
+
+    The exact road map ``q(p)``, rebuilt from the stored v2 columns
+    (:func:`rp2build.geometry.rolling_shutter.cameras_from_sample`), against the stored ``image_source_warped``
+    (the stored source sampled at ``q``: mean |diff| within ``rolling_image_tol``, on road pixels whose ``q`` lies
+    inside the source) and against ``homography_max_deviation_px`` (no sampled road pixel deviates more).
+    """
+    K = _vec(row, "intrinsics", (3, 3))
+    H = _vec(row, "homography", (3, 3))
+    W, Himg = int(row["width"]), int(row["height"])
+    cols = [
+        (int(row[f"readout_direction_{w}"]), float(row[f"readout_duration_{w}_s"]),
+         _vec(row, f"angular_velocity_{w}_radps", (3,)), _vec(row, f"linear_velocity_{w}_mps", (3,)),
+         _vec(row, f"vehicle_origin_{w}_m", (3,)))
+        for w in ("target", "source")
+    ]  # fmt: skip
+    try:
+        tgt, src = rs.cameras_from_sample(raw, _vec(row, "target_from_source", (4, 4)), cols[0], cols[1])
+    except rs.ShutterError as exc:
+        report.fail(where, "rolling_shutter", f"shutter columns: {exc}")
+        return
+    n_t, d_t = _vec(row, "plane_normal_target", (3,)), float(row["camera_height_target_m"])
+    vv, uu = np.mgrid[0:Himg:stride, 0:W:stride].astype(np.float64)
+    uv = np.column_stack([uu.ravel(), vv.ravel()])
+    rm = rs.road_map(tgt, src, K, uv, -n_t, -d_t)  # world = target reference optical: m = -n_t, e = -d_t
+    on = rm.on_road
+    q = rs.raw_to_stored_pixels(raw, K, rm.uv_source_raw_px[on])
+    by_h = apply_homography(np.linalg.inv(H), uv[on])
+    m = 2.0
+    inside = (q[:, 0] >= m) & (q[:, 0] <= W - 1 - m) & (q[:, 1] >= m) & (q[:, 1] <= Himg - 1 - m)
+    inside_h = (by_h[:, 0] >= -0.5) & (by_h[:, 0] <= W - 0.5) & (by_h[:, 1] >= -0.5) & (by_h[:, 1] <= Himg - 0.5)
+    dev = np.linalg.norm(by_h - q, axis=1)
+    sel = inside & inside_h & np.isfinite(dev)
+    if np.any(sel):
+        worst = float(dev[sel].max())
+        stored = float(row["homography_max_deviation_px"])
+        report.measure("rolling shutter: sampled H deviation - stored (px)", worst - stored, where)
+        if worst > stored + 1e-3:
+            report.fail(where, "rolling_shutter", f"H deviates {worst:.3g} px from the exact road map, more than the "
+                                                  f"stored homography_max_deviation_px {stored:.3g}")
+    if not np.any(inside):
+        return
+    mx = q[inside, 0].astype(np.float32).reshape(1, -1)
+    my = q[inside, 1].astype(np.float32).reshape(1, -1)
+    resampled = cv2.remap(source, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)[0]
+    pix = uv[on][inside].astype(np.int64)
+    stored_px = warped[pix[:, 1], pix[:, 0]]
+    diff = float(np.mean(np.abs(resampled.astype(np.float32) - stored_px.astype(np.float32)))) / 255
+    report.measure("rolling shutter: warped image vs source at q(p) (mean |diff|)", diff, where)
+    if not diff <= config.rolling_image_tol:
+        report.fail(where, "images", f"image_source_warped differs from image_source sampled at the exact road "
+                                     f"map: mean |diff| {diff:.4f} (tolerance {config.rolling_image_tol:g})")
+
+
+def _check_row(
+    row: dict[str, Any], split: str, segment: str, config: VerifyConfig, report: Report,
+    cameras: dict[int, Intrinsics] | None = None,
+) -> str:  # fmt: skip
     sid = str(row["sample_id"])
     cam, t = int(row["camera"]), int(row["timestamp_target_us"])
     expected = f"{segment}/{CAMERA_NAMES.get(cam, '?')}/{t}"
@@ -270,7 +449,11 @@ def _check_row(row: dict[str, Any], split: str, segment: str, config: VerifyConf
             report.fail(sid, "warp", f"road_error_warped {ew:.4f} > road_error_unwarped {eu:.4f} + "
                                      f"{config.warp_sample_tol:g}: the homography does not align the road")
     if config.check_images:
-        check_images(row, config, report, sid)
+        check_images(row, config, report, sid, (cameras or {}).get(cam))
+    try:
+        check_rolling_shutter(row, (cameras or {}).get(cam), config, report, sid)
+    except Rp2Error as exc:
+        report.fail(sid, "rolling_shutter", str(exc))
     return sid
 
 
@@ -289,6 +472,7 @@ def check_shard(path: Path, out: Path, config: VerifyConfig, report: Report, ind
         report.fail(rel, "schema", f"cannot read: {exc}")
         return
     columns = None if config.check_images else [n for n in pf.schema_arrow.names if n not in IMAGE_COLUMNS]
+    cameras = camera_calibrations(out, split, segment)
     entries: list[tuple[str, str]] = []
     last: tuple[int, int] | None = None
     for _, table in iter_row_groups(path, columns):
@@ -300,7 +484,7 @@ def check_shard(path: Path, out: Path, config: VerifyConfig, report: Report, ind
             return
         for row in table_rows(table):
             report.counts["rows"] += 1
-            sid = _check_row(row, split, segment, config, report)
+            sid = _check_row(row, split, segment, config, report, cameras)
             key = (int(row["timestamp_target_us"]), int(row["camera"]))
             if last is not None and not key > last:
                 report.fail(sid, "identity", f"rows not sorted by (timestamp_target_us, camera): {key} after {last}")
@@ -402,6 +586,35 @@ def check_stages(out: Path, report: Report, index: _Index) -> None:
         report.fail(failed.relative_to(out).as_posix(), "stage", message)
 
 
+def check_projection(out: Path, config: VerifyConfig, report: Report) -> None:
+    """The ``lidar_camera_projection`` self-check of every extracted segment (its extract marker): a camera whose
+    median offset from Waymo's projections exceeds ``projection_max_median_px`` fails; segments without the
+    component are counted (``projection_absent``), not failed."""
+    for marker in sorted((out / "extract").glob("*/*/_DONE.json")):
+        where = f"{marker.parent.parent.name}/{marker.parent.name}"
+        try:
+            check = read_json(marker).get("projection_check")
+        except (OSError, ValueError) as exc:
+            report.fail(where, "projection", f"unreadable extract marker: {exc}")
+            continue
+        if not check or check.get("status") != "checked":
+            report.counts["projection_absent"] += 1
+            continue
+        report.counts["projection_checked"] += 1
+        for cam, res in sorted((check.get("cameras") or {}).items()):
+            if "median_px" not in res:
+                report.counts["projection_camera_skipped"] += 1
+                continue
+            median, p95 = float(res["median_px"]), float(res["p95_px"])
+            report.measure("lidar_camera_projection: median offset (px)", median, f"{where} {cam}")
+            report.measure("lidar_camera_projection: p95 offset (px)", p95, f"{where} {cam}")
+            if not median <= config.projection_max_median_px:
+                report.fail(f"{where} {cam}", "projection",
+                            f"capture-time projection of {res.get('points')} TOP points is {median:.3g} px (median; "
+                            f"p95 {p95:.3g} px) from Waymo's lidar_camera_projection (tolerance "
+                            f"{config.projection_max_median_px:g} px): the conventions do not hold on this data")
+
+
 def verify(config: VerifyConfig) -> Report:
     """Run every check on ``config.out``; the report holds the failures (none: the dataset is sound).
 
@@ -427,6 +640,7 @@ def verify(config: VerifyConfig) -> Report:
         report.fail("dataset", "identity", "no sample in any shard")
     check_manifests(out, report, index)
     check_stages(out, report, index)
+    check_projection(out, config, report)
     return report
 
 
