@@ -16,7 +16,12 @@ city: ``location_sf`` or >= 5 pedestrians per frame; suburb: the rest) and has o
 ===  ==========  ========  ==========  ==============  =======  =====  ====  ======  =========
 
 The preset replaces segments, frames, split, size, speed, time of day, location, weather, pedestrians, grade and
-cross-slope; ``out``, ``seed``, ``cameras``, ``moving_cars``, ``lidar_noise_m``, ``wild`` and ``overwrite`` apply.
+cross-slope; ``out``, ``seed``, ``cameras``, ``moving_cars``, ``lidar_noise_m``, ``wild``, ``global_shutter`` and
+``overwrite`` apply (so ``make dataset`` builds rolling-shutter FRONT images, the default).
+
+Shutter: the FRONT camera is rolling-shutter with the real Waymo timing (LEFT_TO_RIGHT, shutter 2.56 ms, readout
+43.95 ms, trigger 27.0 ms and ``pose_timestamp`` 52.4 ms after the frame timestamp) unless ``global_shutter``;
+the other cameras, and every camera of an MCAP recording (which carries no shutter model), are global-shutter.
 """
 
 from __future__ import annotations
@@ -54,8 +59,8 @@ class SynthConfig:
     location: Location = field(default="location_sf", metadata={"help": "stats location"})
     weather: Weather = field(default="sunny", metadata={"help": "stats weather and lighting"})
     pedestrians: int = field(default=0, metadata={"help": "pedestrians per frame (stats counts)"})
-    grade_percent: float = field(default=0.0, metadata={"help": "road grade along the start heading, %"})
-    cross_slope_percent: float = field(default=0.0, metadata={"help": "road cross-slope, % (left up > 0)"})
+    grade_percent: float = field(default=0.0, metadata={"help": "road grade along the start heading, percent"})
+    cross_slope_percent: float = field(default=0.0, metadata={"help": "road cross-slope, percent (left up > 0)"})
     moving_cars: int = field(default=2, metadata={"help": "other cars driving (leading, neighbour, oncoming)"})
     lidar_noise_m: float = field(default=0.015, metadata={"help": "LiDAR range noise (std), metres"})
     seed: int = field(default=0, metadata={"help": "random seed (same seed: byte-identical files)"})
@@ -68,6 +73,11 @@ class SynthConfig:
         default="waymo",
         metadata={"help": "waymo: Waymo v2 Parquet; mcap-foxglove / mcap-ros2: MCAP recordings (ROOT/<split>/"
                           "<segment>.mcap); mcap: both families (ROOT/foxglove/..., ROOT/ros2/...)"},
+    )  # fmt: skip
+    global_shutter: bool = field(
+        default=False,
+        metadata={"help": "render FRONT as a global shutter (every pixel at pose_timestamp) instead of the real "
+                          "rolling shutter (LEFT_TO_RIGHT, 43.95 ms readout)"},
     )  # fmt: skip
     overwrite: bool = field(default=False, metadata={"help": "rewrite segments that are already complete"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
@@ -95,6 +105,7 @@ class SegmentSpec:
     moving_cars: int
     lidar_noise_m: float
     wild: bool
+    rolling_shutter: bool = True
 
     @property
     def kind(self) -> str:
@@ -189,7 +200,8 @@ def resolve_segments(cfg: SynthConfig) -> list[SegmentSpec]:
                 time_of_day=cfg.time_of_day, location=cfg.location, weather=cfg.weather,
                 pedestrians=int(cfg.pedestrians), grade_percent=float(cfg.grade_percent),
                 cross_slope_percent=float(cfg.cross_slope_percent), moving_cars=int(cfg.moving_cars),
-                lidar_noise_m=float(cfg.lidar_noise_m), wild=bool(cfg.wild), split=cfg.split)  # fmt: skip
+                lidar_noise_m=float(cfg.lidar_noise_m), wild=bool(cfg.wild), split=cfg.split,
+                rolling_shutter=not cfg.global_shutter and cfg.format == "waymo")  # fmt: skip
     variants: list[dict] = [dict(base) for _ in range(cfg.segments)]
     if cfg.preset == "mini":
         variants = [dict(base, frames=MINI_FRAMES, width=MINI_SIZE_PX[0], height=MINI_SIZE_PX[1], **v) for v in _MINI]

@@ -8,9 +8,16 @@ Timing convention (all from integer microseconds; ``tau`` = seconds since the fi
 - frame ``i`` has ``timestamp_us = t0_us + i * 100_000``: the start of its TOP sweep;
 - LiDAR column ``c`` is fired at ``timestamp + (c + 0.5) / 2650 * 100 ms`` with its own pose (``lidar_pose``);
 - ``vehicle_pose`` is the pose at ``timestamp + 50 ms`` (mid-sweep; the forward column fires then);
-- each camera is exposed (global shutter) at ``pose_timestamp = timestamp + offset``, the moment the sweep
-  crosses its optical axis minus 5 ms (FRONT: +45 ms); its ``pose.transform`` is the pose at that time;
-  ``camera_trigger_time = pose_timestamp - shutter / 2``, ``camera_readout_done_time = trigger + shutter``.
+- rolling-shutter FRONT (the default): the real timing, ``trigger`` 27.0 ms, ``pose_timestamp`` 52.4 ms after
+  the timestamp, shutter 2.56 ms, readout 43.95 ms, LEFT_TO_RIGHT; raw column ``i`` is exposed at
+  ``trigger + shutter / 2 + readout * (i + 0.5) / W`` from the exact pose of the trajectory at that time (the
+  moving cars at that time too);
+- a global-shutter camera is exposed at ``pose_timestamp = timestamp + offset``, the moment the sweep crosses
+  its optical axis minus 5 ms (FRONT: +45 ms); ``camera_trigger_time = pose_timestamp - shutter / 2``,
+  ``camera_readout_done_time = trigger + shutter``;
+- every camera's ``pose.transform`` is the pose at its ``pose_timestamp``, with the velocities there as Waymo
+  writes them: ``linear_velocity`` of the vehicle origin in ``world`` axes, ``angular_velocity`` in ``vehicle``
+  axes (``R(t + dt) = R(t) Exp(dt [w]x)``).
 """
 
 from __future__ import annotations
@@ -19,9 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rp2build.geometry.frames import invert_rigid
+from rp2build.geometry.frames import invert_rigid, invert_rigid_many
+from rp2build.sources.synthetic.capture import Capture, capture
 from rp2build.sources.synthetic.config import SegmentSpec
 from rp2build.sources.synthetic.lidar import LidarSweep, sweep
+from rp2build.sources.synthetic.optics import ShutterTiming
 from rp2build.sources.synthetic.raycast import Caster
 from rp2build.sources.synthetic.render import CameraRenderer, NoiseBank, encode_jpeg, make_lighting
 from rp2build.sources.synthetic.scene import World, build_world, make_layout
@@ -53,8 +62,9 @@ class CameraFrame:
         jpeg: JPEG bytes of the raw (distorted) image.
         world_from_vehicle: (4, 4) float64 pose at the exposure.
         pose_timestamp_s: exposure time, seconds since the epoch.
-        linear_velocity_mps: (3,) float64 in ``world``; angular_velocity_radps: (3,) float64 in ``world``.
-        shutter_s, trigger_time_s, readout_done_time_s: global-shutter parameters (seconds).
+        linear_velocity_mps: (3,) float64 in ``world``; angular_velocity_radps: (3,) float64 in ``vehicle`` axes.
+        shutter_s, trigger_time_s, readout_done_time_s: shutter parameters (seconds since the epoch for the times).
+        rolling_shutter_direction: Waymo RollingShutterReadOutDirection of the camera.
     """
 
     camera: int
@@ -66,6 +76,7 @@ class CameraFrame:
     shutter_s: float
     trigger_time_s: float
     readout_done_time_s: float
+    rolling_shutter_direction: int
 
 
 @dataclass(frozen=True)
@@ -78,6 +89,8 @@ class SynthFrame:
         world_from_vehicle: (4, 4) float64 ``vehicle_pose`` (mid-sweep).
         cameras: images by CameraName id.
         lidar: the TOP sweep.
+        projection: (H, W, 6) float32 ``lidar_camera_projection`` of the first return of TOP (camera, x, y of the
+            first and second camera that captures the point; x, y the raw pixel containing it; 0 = none).
         labelled: whether the frame carries ``lidar_segmentation``.
         counts_lidar, counts_camera: object type -> count for ``stats``.
     """
@@ -87,6 +100,7 @@ class SynthFrame:
     world_from_vehicle: np.ndarray
     cameras: dict[int, CameraFrame]
     lidar: LidarSweep
+    projection: np.ndarray
     labelled: bool
     counts_lidar: dict[int, int]
     counts_camera: dict[int, int]
@@ -126,6 +140,9 @@ class Drive:
                                         spec.pedestrians, rng)  # fmt: skip
         self.caster = Caster(self.world.static, tuple(d.mesh for d in self.world.dynamic))
         self.rigs: dict[int, CameraRig] = {cam: camera_rig(cam, spec.width, spec.height) for cam in spec.cameras}
+        self.timings: dict[int, ShutterTiming] = {
+            cam: rig.timing(SHUTTER_S[spec.time_of_day], spec.rolling_shutter) for cam, rig in self.rigs.items()
+        }  # fmt: skip
         self.lidar: LidarRig = top_lidar()
         self.lighting = make_lighting(spec.time_of_day, spec.weather, self.route.heading0_rad, rng)
         self._noise = NoiseBank(np.random.default_rng([spec.seed, 2]))
@@ -140,7 +157,20 @@ class Drive:
         return (timestamp_us - self.t0_us) / 1e6
 
     def camera_time_us(self, i: int, camera: int) -> int:
-        return self.timestamp_us(i) + int(round(self.rigs[camera].pose_offset_s * 1e6))
+        """``pose_timestamp`` of camera ``camera`` in frame ``i``, microseconds."""
+        return self.timestamp_us(i) + int(round(self.timings[camera].pose_s * 1e6))
+
+    def column_times_s(self, camera: int) -> np.ndarray:
+        """(W,) exposure time of each raw column (centre ``x = i + 0.5``), seconds after the frame timestamp."""
+        rig = self.rigs[camera]
+        x = np.arange(rig.width_px, dtype=np.float64) + 0.5
+        return self.timings[camera].pixel_time_s(x, np.full_like(x, 0.5 * rig.height_px), rig.width_px,
+                                                 rig.height_px)  # fmt: skip
+
+    def capture(self, i: int, camera: int, points_local: np.ndarray) -> Capture:
+        """Capture of static ``local`` points (N, 3) by camera ``camera`` in frame ``i`` (exact trajectory)."""
+        return capture(self.ego.local_from_body, self.rigs[camera].vehicle_from_cam, self.rigs[camera].model,
+                       self.timings[camera], self.tau_s(self.timestamp_us(i)), points_local)  # fmt: skip
 
     def world_from_vehicle_at(self, tau_s: np.ndarray | float) -> np.ndarray:
         """(N, 4, 4) float64 ego pose at times ``tau_s``."""
@@ -165,25 +195,56 @@ class Drive:
         movers = tuple(d.mover for d in self.world.dynamic)
         scan = sweep(self.caster, self.lidar, self.ego, self.world_from_local, movers, tau, rng, spec.lidar_noise_m)
         counts_lidar, counts_camera = self._counts(tau + VEHICLE_POSE_OFFSET_S)
-        return SynthFrame(i, ts, wfv, cams, scan, i % LABEL_EVERY == 0, counts_lidar, counts_camera)
+        projection = self.lidar_camera_projection(i, scan.measured_local)
+        return SynthFrame(i, ts, wfv, cams, scan, projection, i % LABEL_EVERY == 0, counts_lidar, counts_camera)
+
+    def lidar_camera_projection(self, i: int, points_local: np.ndarray) -> np.ndarray:
+        """(H, W, 6) float32 Waymo ``lidar_camera_projection`` of range-image points (H, W, 3) (NaN: no return).
+
+        Each point as stored (measured range, stored pose) is captured by every camera of the drive in id order
+        (:meth:`capture`, rolling shutter solved by bisection on the true trajectory); the first two that see
+        it fill channels (camera, x, y) and (camera, x, y). Convention: x, y are the **integer index of the raw
+        pixel that contains the capture** (``floor`` of the edge-origin position); 0 everywhere for none.
+        """
+        h, w = points_local.shape[:2]
+        flat = points_local.reshape(-1, 3)
+        has = np.all(np.isfinite(flat), axis=1)
+        out = np.zeros((h * w, 6), np.float32)
+        filled = np.zeros(h * w, np.int64)
+        idx = np.flatnonzero(has)
+        for cam in sorted(self.rigs):
+            if idx.size == 0:
+                break
+            cap = self.capture(i, cam, flat[idx])
+            sel = idx[cap.valid]
+            slot = filled[sel]
+            for k in (0, 1):
+                rows = sel[slot == k]
+                vals = np.column_stack([np.full(rows.size, cam), np.floor(cap.x_px[cap.valid][slot == k]),
+                                        np.floor(cap.y_px[cap.valid][slot == k])])  # fmt: skip
+                out[rows, 3 * k : 3 * k + 3] = vals
+            filled[sel] += 1
+            idx = idx[filled[idx] < 2]
+        return out.reshape(h, w, 6)
 
     def _camera_frame(self, i: int, cam: int) -> CameraFrame:
         t_us = self.camera_time_us(i, cam)
         tau = self.tau_s(t_us)
         lfv = self.ego.local_from_body(tau)[0]
         image = self.render_camera(i, cam)
-        shutter = SHUTTER_S[self.spec.time_of_day]
-        pose_time = t_us / 1e6
+        timing = self.timings[cam]
+        frame_s = self.timestamp_us(i) / 1e6
         return CameraFrame(
             camera=cam,
             jpeg=encode_jpeg(image),
             world_from_vehicle=self.world_from_local @ lfv,
-            pose_timestamp_s=pose_time,
+            pose_timestamp_s=t_us / 1e6,
             linear_velocity_mps=self.ego.linear_velocity(tau)[0],
-            angular_velocity_radps=self.ego.angular_velocity(tau)[0],
-            shutter_s=shutter,
-            trigger_time_s=pose_time - shutter / 2.0,
-            readout_done_time_s=pose_time + shutter / 2.0,
+            angular_velocity_radps=self.ego.angular_velocity_body(tau)[0],
+            shutter_s=timing.shutter_s,
+            trigger_time_s=frame_s + timing.trigger_s,
+            readout_done_time_s=frame_s + timing.readout_done_s,
+            rolling_shutter_direction=timing.direction,
         )
 
     def render_camera(self, i: int, cam: int) -> np.ndarray:
@@ -193,8 +254,15 @@ class Drive:
             self._renderers[cam] = CameraRenderer(rig, self.world, self.caster, self._noise, self.lighting)
         tau = self.tau_s(self.camera_time_us(i, cam))
         objects = self.objects_from_local_at(tau) if self.world.dynamic else None
-        return self._renderers[cam].render(self.ego.local_from_body(tau)[0], objects,
-                                           np.random.default_rng([self.spec.seed, 4, i, cam]))  # fmt: skip
+        rng = np.random.default_rng([self.spec.seed, 4, i, cam])
+        if not self.timings[cam].rolling:
+            return self._renderers[cam].render(self.ego.local_from_body(tau)[0], objects, rng)
+        taus = self.tau_s(self.timestamp_us(i)) + self.column_times_s(cam)
+        col_objects = None
+        if self.world.dynamic:
+            col_objects = np.stack([invert_rigid_many(d.mover.local_from_body(taus)) for d in self.world.dynamic])
+        return self._renderers[cam].render(self.ego.local_from_body(tau)[0], objects, rng,
+                                           self.ego.local_from_body(taus), col_objects)  # fmt: skip
 
     def _counts(self, tau: float) -> tuple[dict[int, int], dict[int, int]]:
         lfv = self.ego.local_from_body(tau)[0]

@@ -14,7 +14,7 @@ from rp2build.sources import waymo_schema as ws
 from rp2build.sources.synthetic.config import SegmentSpec, SynthConfig, resolve_segments
 from rp2build.sources.synthetic.drive import Drive
 from rp2build.sources.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
-from rp2build.sources.synthetic.waymo_writer import WaymoSegmentWriter
+from rp2build.sources.synthetic.waymo_writer import COMPONENTS, WaymoSegmentWriter
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ def _complete(root: Path, spec: SegmentSpec, params: dict) -> bool:
         return False
     if old != json.loads(json.dumps(params)):
         return False
-    comps = (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS)
+    comps = COMPONENTS
     return all(Path(ws.component_path(str(root), spec.split, c, spec.name)).is_file() for c in comps)
 
 
@@ -69,7 +69,7 @@ def write_segment(spec: SegmentSpec, root: str | Path, *, overwrite: bool = Fals
     params = build_truth_params(drive)
     npz, js = truth_paths(root, spec.split, spec.name)
     writer = WaymoSegmentWriter(root, spec.split, spec.name, wild=spec.wild, seed=spec.seed)
-    paths = {c: str(writer.path(c)) for c in (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS)}
+    paths = {c: str(writer.path(c)) for c in COMPONENTS}
     if not overwrite and _complete(root, spec, params):
         return SyntheticSegment(spec.split, spec.name, spec.frames, spec.scene, paths, str(npz), str(js), True,
                                 time.perf_counter() - start)  # fmt: skip
@@ -81,7 +81,7 @@ def write_segment(spec: SegmentSpec, root: str | Path, *, overwrite: bool = Fals
                disable=None if progress else True)  # fmt: skip
     try:
         with writer:
-            writer.write_calibrations(drive.rigs, drive.lidar)
+            writer.write_calibrations(drive.rigs, drive.lidar, {c: t.direction for c, t in drive.timings.items()})
             for i in order:
                 writer.add_frame(drive.frame(i), spec.time_of_day, spec.location, spec.weather)
                 bar.update(1)

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rp2build.geometry.frames import invert_rigid_many, rotation_from_rpy
+from rp2build.geometry.frames import invert_rigid_many
+from rp2build.sources.synthetic.optics import rotation_rpy
 from rp2build.sources.synthetic.raycast import Caster
 from rp2build.sources.synthetic.scene import LIDAR_DROPOUT, LIDAR_REFLECTIVITY
 from rp2build.sources.synthetic.sensors import LidarRig
@@ -40,6 +41,8 @@ class LidarSweep:
         labels: (H, W, 2) int32 instance id and semantic class of the first return.
         labels_return2: (H, W, 2) int32 (zeros).
         points_local: (H, W, 3) float64 exact (noise-free) hit points in ``local``, NaN without a return.
+        measured_local: (H, W, 3) float64 the points as stored: the column's (float32) pose, the ray and the
+            float32 measured range, in ``local``; NaN without a return (what a reader decodes).
     """
 
     range_image: np.ndarray
@@ -48,6 +51,7 @@ class LidarSweep:
     labels: np.ndarray
     labels_return2: np.ndarray
     points_local: np.ndarray
+    measured_local: np.ndarray
 
 
 def column_poses_world(ego: Mover, world_from_local: np.ndarray, taus_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -62,7 +66,7 @@ def column_poses_world(ego: Mover, world_from_local: np.ndarray, taus_s: np.ndar
     pose6 = np.concatenate([rpy_from_rotations(wfv[:, :3, :3]), wfv[:, :3, 3]], axis=1).astype(np.float32)
     p = pose6.astype(np.float64)
     out = np.zeros_like(wfv)
-    out[:, :3, :3] = rotation_from_rpy(p[:, 0], p[:, 1], p[:, 2])
+    out[:, :3, :3] = rotation_rpy(p[:, 0], p[:, 1], p[:, 2])
     out[:, :3, 3] = p[:, 3:6]
     out[:, 3, 3] = 1.0
     return pose6, out
@@ -124,6 +128,9 @@ def sweep(caster: Caster, rig: LidarRig, ego: Mover, world_from_local: np.ndarra
     labels[valid, 0] = caster.instances[tri[valid]]
     labels[valid, 1] = caster.labels[tri[valid]]
     points = np.where(valid[:, None], hits.point_local, np.nan)
+    stored_range = image[:, 0].astype(np.float64)
+    measured_pts = origins.reshape(-1, 3) + dirs.reshape(-1, 3) * stored_range[:, None]
+    measured_pts[~valid] = np.nan
     return LidarSweep(
         range_image=image.reshape(h, w, 4),
         range_image_return2=second,
@@ -131,5 +138,6 @@ def sweep(caster: Caster, rig: LidarRig, ego: Mover, world_from_local: np.ndarra
         labels=labels.reshape(h, w, 2),
         labels_return2=np.zeros((h, w, 2), np.int32),
         points_local=points.reshape(h, w, 3),
+        measured_local=measured_pts.reshape(h, w, 3),
     )
 

@@ -40,13 +40,13 @@ from typing import Any
 import numpy as np
 
 from rp2build.config import McapConfig
-from rp2build.geometry.frames import CAM_FROM_OPTICAL, make_transform
+from rp2build.geometry.frames import make_transform
 from rp2build.geometry.quaternion import quaternion_from_rotation
 from rp2build.io.atomic import atomic_path
 from rp2build.sources.mcap.ros2_msgs import full_name, message_definition
-from rp2build.sources.records import CAMERA_NAMES
 from rp2build.sources.synthetic.config import SegmentSpec
 from rp2build.sources.synthetic.drive import Drive, SynthFrame
+from rp2build.sources.synthetic.optics import CAMERA_NAMES, cam_from_optical
 from rp2build.sources.synthetic.trajectory import FRAME_PERIOD_US
 from rp2build.sources.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
 
@@ -296,9 +296,9 @@ def _static_edges(drive: Drive, family: str) -> list[tuple[str, str, np.ndarray]
         if family == ROS2:
             body = f"camera_{camera_slug(cam)}"
             edges.append((BASE_LINK, body, base_from_cam))
-            edges.append((body, optical_frame(cam), CAM_FROM_OPTICAL.copy()))
+            edges.append((body, optical_frame(cam), cam_from_optical()))
         else:
-            edges.append((BASE_LINK, optical_frame(cam), base_from_cam @ CAM_FROM_OPTICAL))
+            edges.append((BASE_LINK, optical_frame(cam), base_from_cam @ cam_from_optical()))
     edges.append((BASE_LINK, LIDAR_FRAME, base_from_vehicle @ drive.lidar.vehicle_from_lidar))
     return edges
 
@@ -340,7 +340,7 @@ def write_recordings(drive: Drive, paths: dict[str, Path], *, progress: bool = T
                     for cam, c in sorted(frame.cameras.items()):
                         rig = drive.rigs[cam]
                         stamp_ns = drive.camera_time_us(i, cam) * 1000
-                        w.calibration(camera_info_topic(cam), stamp_ns, optical_frame(cam), rig.intrinsics.K,
+                        w.calibration(camera_info_topic(cam), stamp_ns, optical_frame(cam), rig.model.K_centre,
                                       rig.distortion, rig.width_px, rig.height_px)  # fmt: skip
                         w.image(image_topic(cam), stamp_ns, optical_frame(cam), c.jpeg)
                 bar.update(1)

@@ -217,8 +217,11 @@ class Caster:
         return Hits(t64, best_tri, point_local, point_tex, normal_local, normal_tex)
 
     def occluded(self, origins_local: np.ndarray, dirs_local: np.ndarray, object_from_local=None,
-                 t_far: float = np.inf) -> np.ndarray:  # fmt: skip
-        """(N,) bool: whether each ray hits anything before ``t_far`` (shadow rays); one transform per object."""
+                 t_far: float = np.inf, groups: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """(N,) bool: whether each ray hits anything before ``t_far`` (shadow rays).
+
+        ``object_from_local`` and ``groups`` as in :meth:`cast` (one transform per object, or per-ray groups).
+        """
         dirs = np.asarray(dirs_local, np.float64).reshape(-1, 3)
         origins = np.broadcast_to(np.asarray(origins_local, np.float64), dirs.shape)
         out = np.zeros(dirs.shape[0], bool)
@@ -232,9 +235,10 @@ class Caster:
                 rays, _ = self._rays_in(k, origins, dirs, object_from_local, None)
                 out |= self.scenes[k].test_occlusions(o3d.core.Tensor(rays), tfar=float(t_far)).numpy().astype(bool)
                 continue
-            rows = self._candidates(k, origins, dirs, object_from_local, None)
+            rows = self._candidates(k, origins, dirs, object_from_local, groups)
             if rows.size:
-                rays, _ = self._rays_in(k, origins[rows], dirs[rows], object_from_local, None)
+                g_k = None if groups is None else groups[rows]
+                rays, _ = self._rays_in(k, origins[rows], dirs[rows], object_from_local, g_k)
                 occ = self.scenes[k].test_occlusions(o3d.core.Tensor(rays), tfar=float(t_far)).numpy().astype(bool)
                 out[rows[occ]] = True
         return out

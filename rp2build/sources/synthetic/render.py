@@ -1,10 +1,13 @@
 """Camera images of the synthetic world: ray casting through the real (distorted) camera model, procedural
 textures anchored to world positions, sun + sky + (at night) headlight and street-lamp lighting.
 
-Convention: for each raw pixel centre ``(u, v)`` of the **distorted** image, ``pixel_rays`` (undistort_normalized)
-gives the ray ``(x, y, 1)`` in ``optical``; it goes to ``cam`` (``CAM_FROM_OPTICAL``), ``vehicle``
-(``vehicle_from_cam``) and ``local`` (the camera-time ``local_from_vehicle``) and is cast there. Cameras are
-global-shutter: every pixel is exposed at the camera's ``pose_timestamp``. Textures are functions of the hit
+Convention: for each raw pixel centre of the **distorted** image (edge origin: column ``i`` at ``x = i + 0.5``),
+the generator's own :class:`.optics.CameraModel` gives the ray ``(x, y, 1)`` in ``optical``; it goes to ``cam``
+(``CAM_FROM_OPTICAL_ROT``), ``vehicle`` (``vehicle_from_cam``) and ``local`` and is cast there. A global-shutter
+image is cast from one pose (the ``pose_timestamp``); a rolling-shutter image from one exact pose **per raw
+column** (the ego pose of the trajectory at that column's time, the moving cars placed at that time too), all
+columns in one batched cast. Shadows of moving cars follow the column time too; headlights use the image's
+pose (lighting only). Textures are functions of the hit
 position (``local`` for static things, the body frame for moving cars), so they stick to the world from frame
 to frame. Output is 8-bit BGR (OpenCV order), encoded as JPEG quality 95.
 """
@@ -18,8 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rp2build.geometry.camera import pixel_rays
-from rp2build.geometry.frames import CAM_FROM_OPTICAL
+from rp2build.sources.synthetic.optics import CAM_FROM_OPTICAL_ROT
 from rp2build.sources.synthetic.raycast import Caster, Hits
 from rp2build.sources.synthetic.scene import Mat, World
 from rp2build.sources.synthetic.sensors import CameraRig
@@ -148,12 +150,12 @@ class CameraRenderer:
         self.caster = caster
         self.noise = noise
         self.light = lighting
-        rays = pixel_rays(rig.intrinsics)
+        rays = rig.model.pixel_centre_rays()
         self.valid_ray = np.all(np.isfinite(rays), axis=-1)
-        self.rays_cam = np.nan_to_num(rays) @ CAM_FROM_OPTICAL[:3, :3].T  # (H, W, 3) in cam
+        self.rays_cam = np.nan_to_num(rays) @ CAM_FROM_OPTICAL_ROT.T  # (H, W, 3) in cam
         h, w = rig.height_px, rig.width_px
-        vv, uu = np.mgrid[0:h, 0:w]
-        r2 = ((uu - rig.intrinsics.cx) / (0.5 * w)) ** 2 + ((vv - rig.intrinsics.cy) / (0.5 * w)) ** 2
+        yy, xx = np.mgrid[0:h, 0:w] + 0.5
+        r2 = ((xx - rig.model.c_u_px) / (0.5 * w)) ** 2 + ((yy - rig.model.c_v_px) / (0.5 * w)) ** 2
         self.vignette = (1.0 - 0.22 * r2).astype(np.float32)
         f32 = lambda v: np.asarray(v, np.float32)  # noqa: E731
         self._sun_dir, self._sun = f32(lighting.sun_dir_local), f32(lighting.sun_rgb)
@@ -161,13 +163,17 @@ class CameraRenderer:
         self._zenith, self._horizon = f32(lighting.sky_zenith_rgb), f32(lighting.sky_horizon_rgb)
 
     def render(self, local_from_vehicle: np.ndarray, object_from_local: np.ndarray | None,
-               rng: np.random.Generator) -> np.ndarray:  # fmt: skip
-        """The raw image, (H, W, 3) uint8 BGR, for the camera-time pose ``local_from_vehicle`` (4, 4).
+               rng: np.random.Generator, column_local_from_vehicle: np.ndarray | None = None,
+               column_object_from_local: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """The raw image, (H, W, 3) uint8 BGR.
 
         Args:
-            local_from_vehicle: (4, 4) float64 pose at the exposure.
-            object_from_local: (K, 4, 4) poses of the moving objects at the exposure (None: none).
+            local_from_vehicle: (4, 4) float64 pose at the ``pose_timestamp`` (global shutter: every pixel's).
+            object_from_local: (K, 4, 4) poses of the moving objects at that time (None: none).
             rng: sensor-noise generator of this frame and camera.
+            column_local_from_vehicle: rolling shutter: (W, 4, 4) float64 pose at each raw column's time
+                (None: global shutter).
+            column_object_from_local: rolling shutter: (K, W, 4, 4) moving objects at each column's time.
         """
         local_from_cam = local_from_vehicle @ self.rig.vehicle_from_cam
         rot, origin = local_from_cam[:3, :3], local_from_cam[:3, 3]
@@ -175,12 +181,22 @@ class CameraRenderer:
         out = np.empty((h, w, 3), np.float32)
         lamps = self._nearby_lamps(origin)
         rows = max(8, _CHUNK_PIXELS // w)
+        if column_local_from_vehicle is not None:
+            col_cam = np.einsum("wij,jk->wik", column_local_from_vehicle, self.rig.vehicle_from_cam)
+            col_rot, col_origin = col_cam[:, :3, :3], col_cam[:, :3, 3]
 
         def chunk(r0: int) -> None:
             r1 = min(h, r0 + rows)
-            dirs = np.einsum("ij,kj->ik", self.rays_cam[r0:r1].reshape(-1, 3), rot)
-            hits = self.caster.cast(origin, dirs, object_from_local)
-            rgb = self._shade(hits, origin, dirs, local_from_vehicle, object_from_local, lamps)
+            if column_local_from_vehicle is None:
+                dirs = np.einsum("ij,kj->ik", self.rays_cam[r0:r1].reshape(-1, 3), rot)
+                hits = self.caster.cast(origin, dirs, object_from_local)
+                rgb = self._shade(hits, dirs, local_from_vehicle, object_from_local, None, lamps)
+            else:
+                dirs = np.einsum("wij,rwj->rwi", col_rot, self.rays_cam[r0:r1]).reshape(-1, 3)
+                origins = np.broadcast_to(col_origin[None], (r1 - r0, w, 3)).reshape(-1, 3)
+                groups = np.tile(np.arange(w), r1 - r0)
+                hits = self.caster.cast(origins, dirs, column_object_from_local, groups)
+                rgb = self._shade(hits, dirs, local_from_vehicle, column_object_from_local, groups, lamps)
             rgb[~self.valid_ray[r0:r1].reshape(-1)] = 0.0
             out[r0:r1] = rgb.reshape(r1 - r0, w, 3)
 
@@ -213,7 +229,7 @@ class CameraRenderer:
         glow = np.exp(-(1.0 - np.clip(cos_sun, -1, 1)) * 60.0)[:, None] * self._sun * 1.5
         return sky + glow
 
-    def _shade(self, hits: Hits, origin, dirs, local_from_vehicle, object_from_local, lamps) -> np.ndarray:
+    def _shade(self, hits: Hits, dirs, local_from_vehicle, object_from_local, groups, lamps) -> np.ndarray:
         light, c = self.light, self.caster
         n = dirs.shape[0]
         rgb = np.empty((n, 3), np.float32)
@@ -245,7 +261,8 @@ class CameraRenderer:
             if light.shadows:
                 li = np.flatnonzero(lit)
                 start = p[li].astype(np.float64) + nl[li] * 0.02
-                occ = c.occluded(start, np.broadcast_to(light.sun_dir_local, start.shape), object_from_local)
+                occ = c.occluded(start, np.broadcast_to(light.sun_dir_local, start.shape), object_from_local,
+                                 groups=None if groups is None else groups[idx[li]])  # fmt: skip
                 vis[li[occ]] = 0.0
             irr += self._sun * (np.maximum(ndots, 0.0) * vis)[:, None]
         if light.artificial:

@@ -1,8 +1,8 @@
 """Sensor rigs of the synthetic car: the five Waymo cameras and the TOP lidar (format independent).
 
 Convention: ``vehicle_from_cam`` maps the Waymo ``cam`` frame (x forward, y left, z up) to ``vehicle``; camera
-principal points ``c_u, c_v`` are in Waymo's **edge** convention (0 at the left/top edge of the first pixel), and
-``Intrinsics`` (pixel-centre convention) is derived from them with ``Intrinsics.from_waymo``. Images of another
+principal points ``c_u, c_v`` are in Waymo's **edge** convention (0 at the left/top edge of the first pixel); the
+generator's own :class:`.optics.CameraModel` works in that convention (no reader code). Images of another
 size than 1920 wide scale ``f`` and ``c`` by ``width / 1920`` and ``height / 1280`` (edge convention, so
 ``c`` scales exactly with the image). The TOP lidar uses the real geometry: 64 x 2650, uniform beams from
 -0.306 to +0.044 rad, at (1.43, 0, 2.184) m in ``vehicle``, yawed 147.9 degrees.
@@ -15,17 +15,28 @@ from dataclasses import dataclass
 import numpy as np
 
 from rp2build.errors import ConfigError
-from rp2build.geometry.camera import Intrinsics
-from rp2build.geometry.frames import make_transform, rotation_from_rpy
-from rp2build.sources import range_image as ri
-from rp2build.sources.records import CAMERA_IDS, CAMERA_NAMES
+from rp2build.sources.synthetic.optics import (
+    CAMERA_NAMES,
+    GLOBAL_SHUTTER,
+    LEFT_TO_RIGHT,
+    CameraModel,
+    ShutterTiming,
+    lidar_column_azimuths_rad,
+    lidar_directions,
+    lidar_row_inclinations_rad,
+    rigid,
+    rotation_rpy,
+)
 from rp2build.sources.synthetic.trajectory import SWEEP_S, camera_pose_offset_s
 
 #: Reference image size of the front cameras (FRONT, FRONT_LEFT, FRONT_RIGHT) and of the SIDE cameras.
 FRONT_SIZE_PX = (1920, 1280)
 SIDE_SIZE_PX = (1920, 886)
-#: Waymo RollingShutterReadOutDirection GLOBAL_SHUTTER: the synthetic cameras expose every pixel at once.
-GLOBAL_SHUTTER = 5
+#: Real FRONT rolling-shutter timing (WAYMO_V2.md), seconds after the frame timestamp: LEFT_TO_RIGHT.
+FRONT_SHUTTER_S = 0.00256
+FRONT_READOUT_S = 0.04395
+FRONT_TRIGGER_S = 0.0270
+FRONT_POSE_S = 0.0524
 
 
 @dataclass(frozen=True)
@@ -64,7 +75,7 @@ class CameraRig:
         f_u_px, f_v_px, c_u_px, c_v_px: Waymo intrinsics (edge convention for ``c``).
         distortion: (5,) float64 ``[k1, k2, p1, p2, k3]``.
         vehicle_from_cam: (4, 4) float64 extrinsic (Waymo ``cam`` frame).
-        intrinsics: the same model in the pixel-centre convention.
+        model: the generator's own camera model (edge-origin pixels, distortion).
         pose_offset_s: exposure (``pose_timestamp``) after the sweep start, seconds.
     """
 
@@ -75,7 +86,7 @@ class CameraRig:
     c_v_px: float
     distortion: np.ndarray
     vehicle_from_cam: np.ndarray
-    intrinsics: Intrinsics
+    model: CameraModel
     pose_offset_s: float
 
     @property
@@ -84,11 +95,23 @@ class CameraRig:
 
     @property
     def width_px(self) -> int:
-        return self.intrinsics.width_px
+        return self.model.width_px
 
     @property
     def height_px(self) -> int:
-        return self.intrinsics.height_px
+        return self.model.height_px
+
+    def timing(self, shutter_s: float, rolling: bool) -> ShutterTiming:
+        """The exposure timing of this camera (seconds after the frame timestamp).
+
+        ``rolling`` and FRONT: the real FRONT timing (LEFT_TO_RIGHT, shutter 2.56 ms, readout 43.95 ms, trigger
+        27.0 ms, ``pose_timestamp`` 52.4 ms). Otherwise a global shutter of ``shutter_s`` centred on the pose time
+        (``trigger = pose - shutter / 2``, ``readout_done = trigger + shutter``).
+        """
+        if rolling and self.camera == 1:
+            return ShutterTiming(LEFT_TO_RIGHT, FRONT_SHUTTER_S, FRONT_TRIGGER_S, FRONT_READOUT_S, FRONT_POSE_S)
+        pose = self.pose_offset_s
+        return ShutterTiming(GLOBAL_SHUTTER, shutter_s, pose - shutter_s / 2.0, 0.0, pose)
 
 
 def camera_rig(camera: int, width_px: int, height_px: int) -> CameraRig:
@@ -110,9 +133,9 @@ def camera_rig(camera: int, width_px: int, height_px: int) -> CameraRig:
     c_u, c_v = spec.c_u_px * sx, spec.c_v_px * sy_own
     dist = np.array(spec.distortion, np.float64)
     roll, pitch, yaw = spec.roll_pitch_yaw_rad
-    vehicle_from_cam = make_transform(rotation_from_rpy(roll, pitch, yaw), spec.position_m)
-    intr = Intrinsics.from_waymo(f_u, f_v, c_u, c_v, dist, w, h)
-    return CameraRig(camera, f_u, f_v, c_u, c_v, dist, vehicle_from_cam, intr, camera_pose_offset_s(yaw))
+    vehicle_from_cam = rigid(rotation_rpy(roll, pitch, yaw), spec.position_m)
+    model = CameraModel(f_u, f_v, c_u, c_v, dist, w, h)
+    return CameraRig(camera, f_u, f_v, c_u, c_v, dist, vehicle_from_cam, model, camera_pose_offset_s(yaw))
 
 
 def camera_ids(names_or_ids: tuple[int, ...]) -> tuple[int, ...]:
@@ -122,7 +145,7 @@ def camera_ids(names_or_ids: tuple[int, ...]) -> tuple[int, ...]:
         raise ConfigError("at least one camera is needed (FRONT = 1)")
     for c in out:
         if c not in CAMERA_NAMES:
-            raise ConfigError(f"camera id {c} is not a Waymo CameraName {CAMERA_IDS}")
+            raise ConfigError(f"camera id {c} is not a Waymo CameraName {sorted(CAMERA_NAMES)}")
     return tuple(out)
 
 
@@ -134,7 +157,7 @@ class LidarRig:
         vehicle_from_lidar: (4, 4) float64.
         inclination_min_rad, inclination_max_rad: uniform beams (``beam_inclination.values`` is null).
         height_px, width_px: range-image size (64 x 2650).
-        directions_lidar: (H, W, 3) float64 unit rays in the lidar frame, from ``range_image`` (row 0 highest).
+        directions_lidar: (H, W, 3) float64 unit rays in the lidar frame (``optics`` firing model, row 0 highest).
         column_offsets_s: (W,) firing time of each column after the sweep start, seconds.
         max_range_m: returns beyond this are dropped.
     """
@@ -151,8 +174,9 @@ class LidarRig:
 
 def top_lidar() -> LidarRig:
     """The TOP lidar of a Waymo car (real geometry)."""
-    ext = make_transform(rotation_from_rpy(0.0, 0.0, 147.9 * _DEG), (1.43, 0.0, 2.184))
+    yaw = 147.9 * _DEG
+    ext = rigid(rotation_rpy(0.0, 0.0, yaw), (1.43, 0.0, 2.184))
     h, w, lo, hi = 64, 2650, -0.306, 0.044
-    dirs = ri.beam_directions_lidar(ri.beam_inclinations(h, lo, hi, None), ri.column_azimuths(w, ext))
+    dirs = lidar_directions(lidar_row_inclinations_rad(h, lo, hi), lidar_column_azimuths_rad(w, yaw))
     offsets = (np.arange(w, dtype=np.float64) + 0.5) / w * SWEEP_S
     return LidarRig(ext, lo, hi, h, w, dirs, offsets)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rp2build.errors import ShapeError
-from rp2build.geometry.frames import rotation_from_rpy
+from rp2build.sources.synthetic.optics import rotation_rpy
 
 #: Frame period of the drive (10 Hz), microseconds.
 FRAME_PERIOD_US = 100_000
@@ -217,7 +217,7 @@ class Mover:
             out[:, :3, :3] = out[:, :3, :3] @ flip
         if self.suspension is not None:
             roll, pitch = self.suspension.roll_pitch(tau)
-            out[:, :3, :3] = out[:, :3, :3] @ rotation_from_rpy(roll, pitch, np.zeros_like(roll))
+            out[:, :3, :3] = out[:, :3, :3] @ rotation_rpy(roll, pitch, np.zeros_like(roll))
         return out
 
     def linear_velocity(self, tau_s: np.ndarray | float) -> np.ndarray:
@@ -228,13 +228,24 @@ class Mover:
         v = self.speed_mps
         return np.stack([v * np.cos(h), v * np.sin(h), v * (g.grad_x * np.cos(h) + g.grad_y * np.sin(h))], -1)
 
-    def angular_velocity(self, tau_s: np.ndarray | float, step_s: float = 1e-3) -> np.ndarray:
+    def angular_velocity(self, tau_s: np.ndarray | float, step_s: float = 1e-4) -> np.ndarray:
         """(N, 3) float64 angular velocity in ``local`` (= ``world`` axes), rad/s, by central differences."""
         tau = np.atleast_1d(np.asarray(tau_s, np.float64))
         r_plus = self.local_from_body(tau + step_s)[:, :3, :3]
         r_minus = self.local_from_body(tau - step_s)[:, :3, :3]
         delta = r_plus @ np.transpose(r_minus, (0, 2, 1))
         return _rotation_log(delta) / (2.0 * step_s)
+
+    def angular_velocity_body(self, tau_s: np.ndarray | float, step_s: float = 1e-4) -> np.ndarray:
+        """(N, 3) float64 angular velocity in the **body** axes (Waymo: vehicle axes), rad/s.
+
+        Convention: ``R(t + dt) = R(t) Exp(dt [w]x)`` (right-multiplied), ``w = R(t)ᵀ w_world``; central
+        differences ``log(R(t - h)ᵀ R(t + h)) / 2h``.
+        """
+        tau = np.atleast_1d(np.asarray(tau_s, np.float64))
+        r_plus = self.local_from_body(tau + step_s)[:, :3, :3]
+        r_minus = self.local_from_body(tau - step_s)[:, :3, :3]
+        return _rotation_log(np.transpose(r_minus, (0, 2, 1)) @ r_plus) / (2.0 * step_s)
 
 
 def _rotation_log(rot: np.ndarray) -> np.ndarray:

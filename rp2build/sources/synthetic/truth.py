@@ -5,9 +5,14 @@ The ``.npz`` holds (float64 unless said; F frames):
 - ``timestamps_us`` (F,) int64: ``key.frame_timestamp_micros`` (sweep starts);
 - ``vehicle_pose_timestamp_s`` (F,), ``world_from_vehicle`` (F, 4, 4): the ``vehicle_pose`` rows (mid-sweep);
 - per camera ``NAME`` (``FRONT`` ...): ``camera_NAME_world_from_vehicle`` (F, 4, 4) and
-  ``camera_NAME_pose_timestamp_s`` (F,) (the exposure), ``camera_NAME_vehicle_from_cam`` (4, 4),
-  ``camera_NAME_K`` (3, 3) (pixel-centre convention), ``camera_NAME_distortion`` (5,), ``camera_NAME_size_px``
-  (2,) int64 (width, height);
+  ``camera_NAME_pose_timestamp_s`` (F,) (the image's ``pose.transform`` and ``pose_timestamp``),
+  ``camera_NAME_vehicle_from_cam`` (4, 4), ``camera_NAME_K`` (3, 3) (pixel-centre convention of the
+  undistorted image), ``camera_NAME_intrinsic`` (4,) ``f_u, f_v, c_u, c_v`` (Waymo edge convention),
+  ``camera_NAME_distortion`` (5,), ``camera_NAME_size_px`` (2,) int64 (width, height),
+  ``camera_NAME_timing`` (5,) ``direction, shutter, trigger, readout, pose`` (direction a Waymo
+  RollingShutterReadOutDirection; times in seconds after the frame timestamp: FRONT rolling shutter
+  ``2, 0.00256, 0.027, 0.04395, 0.0524``), ``camera_NAME_linear_velocity_mps`` (F, 3) (``world`` axes) and
+  ``camera_NAME_angular_velocity_radps`` (F, 3) (``vehicle`` axes), both at ``pose_timestamp``;
 - ``plane_normal`` (F, 3) unit up normal ``m`` and ``plane_offset_m`` (F,) ``e`` of the road plane in ``world``
   (``m · X = e``; one plane per segment, repeated per frame, exact: the road mesh lies on it);
 - ``world_from_local`` (4, 4) (a pure translation), ``mesh_vertices_local`` (V, 3), ``mesh_triangles`` (T, 3)
@@ -20,6 +25,19 @@ The ``.npz`` holds (float64 unless said; F frames):
 - ``vehicle_from_lidar`` (4, 4) of TOP.
 
 The ``.json`` holds the resolved segment spec, the route and road layout, the timing conventions and counts.
+
+:class:`SegmentTruth` answers what a test needs to compare a built dataset with the exact capture, with the
+generator's own conventions (``optics``, ``capture``; nothing from the reader). Times are seconds **relative to
+the image's** ``pose_timestamp``; raw pixels are edge-origin (column ``i`` spans ``[i, i + 1)``); stored pixels
+are pixel-centre coordinates of the undistorted, cropped (``crop = (x0, y0, w, h)``) and resized image,
+``u' = (u - x0 + 0.5) * sx - 0.5`` with ``u = x_undistorted_edge - 0.5``:
+
+- :meth:`SegmentTruth.camera_world_from_optical_at` (frame, camera, times): exact trajectory poses;
+- :meth:`SegmentTruth.pixel_time_s`: the time of raw pixels;
+- :meth:`SegmentTruth.capture` (frame, camera, world points): raw pixel, ``t*`` and depth at ``t*``;
+- :meth:`SegmentTruth.stored_pixels` / :meth:`SegmentTruth.raw_of_stored`: raw <-> stored pixels;
+- :meth:`SegmentTruth.raycast_raw`: the surface each raw pixel sees, each ray from the camera at its own time
+  (the moving cars at that time too).
 """
 
 from __future__ import annotations
@@ -37,13 +55,20 @@ from rp2build.geometry.frames import invert_rigid
 from rp2build.geometry.plane import Plane
 from rp2build.io.atomic import write_bytes
 from rp2build.io.npz import npz_bytes
-from rp2build.sources.records import CAMERA_NAMES
+from rp2build.sources.synthetic.capture import capture as _capture
+from rp2build.sources.synthetic.optics import (
+    CAMERA_NAMES,
+    CameraModel,
+    ShutterTiming,
+    cam_from_optical,
+    stored_from_undistorted,
+)
 from rp2build.sources.synthetic.raycast import Caster
 from rp2build.sources.synthetic.scene import Mesh
 from rp2build.sources.synthetic.trajectory import Mover, RoadPlane, Route, Suspension
 
 #: Bumped whenever the generator changes what it writes for a spec (reruns then rewrite).
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 
 def truth_paths(root: str | Path, split: str, segment: str) -> tuple[Path, Path]:
@@ -106,15 +131,117 @@ class SegmentTruth:
         return self.arrays[f"camera_{CAMERA_NAMES[camera]}_pose_timestamp_s"]
 
     def world_from_optical(self, frame: int, camera: int = 1) -> np.ndarray:
-        """(4, 4) ``world_from_optical`` of camera ``camera`` at its exposure in frame ``frame``."""
-        from rp2build.geometry.frames import CAM_FROM_OPTICAL
-
+        """(4, 4) ``world_from_optical`` of camera ``camera`` at its ``pose_timestamp`` in frame ``frame``."""
         name = CAMERA_NAMES[camera]
-        return (
-            self.camera_world_from_vehicle(camera)[frame]
-            @ self.arrays[f"camera_{name}_vehicle_from_cam"]
-            @ (CAM_FROM_OPTICAL)
+        return self.camera_world_from_vehicle(camera)[frame] @ self.arrays[f"camera_{name}_vehicle_from_cam"] @ (
+            cam_from_optical()
         )
+
+    # --- exact capture (rolling shutter) ------------------------------------------------------------------------
+    def camera_model(self, camera: int = 1) -> CameraModel:
+        """The raw camera model (edge-origin pixels, distortion) of camera ``camera``."""
+        name = CAMERA_NAMES[camera]
+        f_u, f_v, c_u, c_v = (float(v) for v in self.arrays[f"camera_{name}_intrinsic"])
+        w, h = (int(v) for v in self.arrays[f"camera_{name}_size_px"])
+        return CameraModel(f_u, f_v, c_u, c_v, self.arrays[f"camera_{name}_distortion"].astype(np.float64), w, h)
+
+    def camera_timing(self, camera: int = 1) -> ShutterTiming:
+        """The shutter timing of camera ``camera`` (seconds after the frame timestamp)."""
+        d, shutter, trigger, readout, pose = (float(v) for v in self.arrays[f"camera_{CAMERA_NAMES[camera]}_timing"])
+        return ShutterTiming(int(d), shutter, trigger, readout, pose)
+
+    def frame_tau_s(self, frame: int) -> float:
+        """The frame timestamp, seconds since the segment start."""
+        return (int(self.timestamps_us[frame]) - int(self.params["t0_us"])) / 1e6
+
+    def ego_local_from_vehicle(self, tau_s: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) exact ego pose ``local_from_vehicle`` at times ``tau_s`` (N,) since the segment start."""
+        return _mover(self.route, self.arrays["ego_motion"][0]).local_from_body(tau_s)
+
+    def camera_world_from_optical_at(self, frame: int, camera: int, times_s: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) exact ``world_from_optical`` at times (N,) relative to the image's ``pose_timestamp``."""
+        t = np.atleast_1d(np.asarray(times_s, np.float64))
+        tau = self.frame_tau_s(frame) + self.camera_timing(camera).pose_s + t
+        lfo = np.einsum("nij,jk->nik", self.ego_local_from_vehicle(tau),
+                        self.arrays[f"camera_{CAMERA_NAMES[camera]}_vehicle_from_cam"] @ cam_from_optical())  # fmt: skip
+        lfo[:, :3, 3] += self.world_from_local[:3, 3]
+        return lfo
+
+    def pixel_time_s(self, camera: int, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+        """Exposure time of raw edge-origin pixel positions, seconds relative to ``pose_timestamp``."""
+        m, timing = self.camera_model(camera), self.camera_timing(camera)
+        return timing.pixel_time_s(x_px, y_px, m.width_px, m.height_px) - timing.pose_s
+
+    def capture(self, frame: int, camera: int, points_world: np.ndarray):
+        """Capture of static ``world`` points (N, 3) by camera ``camera`` of frame ``frame`` (exact trajectory).
+
+        Returns:
+            :class:`.capture.Capture` with ``x_px, y_px`` the raw edge-origin pixel, ``t_s`` the capture time
+            **relative to pose_timestamp**, ``depth_m`` the z-depth in the camera at ``t_s``, ``valid``.
+        """
+        pts = np.asarray(points_world, np.float64).reshape(-1, 3) - self.world_from_local[:3, 3]
+        timing = self.camera_timing(camera)
+        cap = _capture(self.ego_local_from_vehicle, self.arrays[f"camera_{CAMERA_NAMES[camera]}_vehicle_from_cam"],
+                       self.camera_model(camera), timing, self.frame_tau_s(frame), pts)  # fmt: skip
+        return type(cap)(cap.x_px, cap.y_px, cap.t_s - timing.pose_s, cap.depth_m, cap.valid)
+
+    def stored_pixels(self, camera: int, x_px: np.ndarray, y_px: np.ndarray, crop: tuple[int, int, int, int],
+                      resize: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Stored-image pixel-centre coordinates ``(u', v')`` of raw edge-origin positions (undistort, crop, resize)."""
+        m = self.camera_model(camera)
+        ray = m.rays(x_px, y_px)
+        xu, yu = m.f_u_px * ray[..., 0] + m.c_u_px, m.f_v_px * ray[..., 1] + m.c_v_px
+        xs, ys = stored_from_undistorted(xu, yu, crop, resize)
+        return xs - 0.5, ys - 0.5
+
+    def raw_of_stored(self, camera: int, u_px: np.ndarray, v_px: np.ndarray, crop: tuple[int, int, int, int],
+                      resize: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Raw edge-origin positions of stored pixel-centre coordinates (inverse of :meth:`stored_pixels`)."""
+        m = self.camera_model(camera)
+        x0, y0, w, h = crop
+        sx, sy = (1.0, 1.0) if resize is None else (resize[0] / w, resize[1] / h)
+        xu = (np.asarray(u_px, np.float64) + 0.5) / sx + x0
+        yu = (np.asarray(v_px, np.float64) + 0.5) / sy + y0
+        xd, yd = m.distort((xu - m.c_u_px) / m.f_u_px, (yu - m.c_v_px) / m.f_v_px)
+        return m.f_u_px * xd + m.c_u_px, m.f_v_px * yd + m.c_v_px
+
+    def raycast_raw(self, frame: int, camera: int, x_px: np.ndarray, y_px: np.ndarray, *,
+                    moving: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """What raw pixel positions see: each ray cast from the exact camera at its pixel's own time.
+
+        Args:
+            frame, camera: the image.
+            x_px, y_px: (N,) raw edge-origin positions.
+            moving: place the moving cars at each ray's time (False: static world only).
+
+        Returns:
+            points_world (N, 3) float64 (NaN: no hit), depth_m (N,) z-depth in the camera at the ray's time,
+            labels (N,) int8 Waymo class (0: no hit).
+        """
+        x, y = np.asarray(x_px, np.float64).ravel(), np.asarray(y_px, np.float64).ravel()
+        m = self.camera_model(camera)
+        times = self.pixel_time_s(camera, x, y)
+        uniq, groups = np.unique(times, return_inverse=True)
+        wfo = self.camera_world_from_optical_at(frame, camera, uniq)
+        rays = m.rays(x, y)
+        ok = np.all(np.isfinite(rays), axis=1)
+        rays = np.nan_to_num(rays)
+        rot = wfo[groups, :3, :3]
+        dirs = np.einsum("nij,nj->ni", rot, rays)
+        origins = wfo[groups, :3, 3] - self.world_from_local[:3, 3]
+        caster = _caster(self)
+        objects = None
+        if moving and caster.num_dynamic:
+            tau = self.frame_tau_s(frame) + self.camera_timing(camera).pose_s + uniq
+            motion = self.arrays["dynamic_motion"]
+            objects = np.stack([np.stack([invert_rigid(p) for p in _mover(self.route, row).local_from_body(tau)])
+                                for row in motion])  # fmt: skip
+        hits = caster.cast(origins, dirs, objects, groups if objects is not None else None)
+        hit = hits.hit & ok
+        pts = np.where(hit[:, None], hits.point_local + self.world_from_local[:3, 3], np.nan)
+        depth = np.where(hit, hits.t, np.nan)  # unit-z optical rays: t is the z-depth
+        labels = np.where(hit, caster.labels[np.maximum(hits.triangle, 0)], 0).astype(np.int8)
+        return pts, depth, labels
 
     def plane(self, frame: int = 0) -> Plane:
         """The road plane of frame ``frame`` in ``world``."""
@@ -183,7 +310,13 @@ def build_truth_arrays(drive) -> dict[str, np.ndarray]:
         out[f"camera_{name}_world_from_vehicle"] = drive.world_from_vehicle_at((t_us - drive.t0_us) / 1e6)
         out[f"camera_{name}_pose_timestamp_s"] = t_us / 1e6
         out[f"camera_{name}_vehicle_from_cam"] = rig.vehicle_from_cam.copy()
-        out[f"camera_{name}_K"] = rig.intrinsics.K.copy()
+        out[f"camera_{name}_K"] = rig.model.K_centre
+        out[f"camera_{name}_intrinsic"] = np.array([rig.f_u_px, rig.f_v_px, rig.c_u_px, rig.c_v_px])
+        tm = drive.timings[cam]
+        out[f"camera_{name}_timing"] = np.array([tm.direction, tm.shutter_s, tm.trigger_s, tm.readout_s, tm.pose_s])
+        taus_cam = (t_us - drive.t0_us) / 1e6
+        out[f"camera_{name}_linear_velocity_mps"] = drive.ego.linear_velocity(taus_cam)
+        out[f"camera_{name}_angular_velocity_radps"] = drive.ego.angular_velocity_body(taus_cam)
         out[f"camera_{name}_distortion"] = rig.distortion.copy()
         out[f"camera_{name}_size_px"] = np.array([rig.width_px, rig.height_px], np.int64)
     plane = drive.route.plane
@@ -243,7 +376,17 @@ def build_truth_params(drive) -> dict:
             "vehicle_pose_offset_s": tr.VEHICLE_POSE_OFFSET_S,
             "camera_pose_offset_s": {CAMERA_NAMES[c]: rig.pose_offset_s for c, rig in sorted(drive.rigs.items())},
             "lidar_column_fire_s": "(c + 0.5) / W * sweep_s after the frame timestamp",
-            "camera": "global shutter: trigger = pose_timestamp - shutter/2, readout_done = trigger + shutter",
+            "camera": {CAMERA_NAMES[c]: ("rolling shutter LEFT_TO_RIGHT: column i exposed at trigger + shutter/2 + "
+                                         "readout * (i + 0.5) / W after the frame timestamp, from its own pose"
+                                         if t.rolling else "global shutter: trigger = pose_timestamp - shutter/2, "
+                                         "readout_done = trigger + shutter")
+                       for c, t in sorted(drive.timings.items())},
+            "camera_timing_s": {CAMERA_NAMES[c]: {"direction": t.direction, "shutter": t.shutter_s,
+                                                  "trigger": t.trigger_s, "readout": t.readout_s, "pose": t.pose_s}
+                                for c, t in sorted(drive.timings.items())},
+            "velocities": "linear_velocity: world axes; angular_velocity: vehicle axes; both at pose_timestamp",
+            "lidar_camera_projection": "TOP return 1 captured by the rolling-shutter model (bisection on the "
+                                       "true trajectory); x, y = floor of the raw edge-origin pixel",
             "labelled_frames": f"index % {drive_mod.LABEL_EVERY} == 0",
         },
         "lighting": {"time_of_day": drive.spec.time_of_day, "weather": drive.spec.weather},

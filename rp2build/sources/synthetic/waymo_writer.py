@@ -26,13 +26,29 @@ import pyarrow.parquet as pq
 
 from rp2build.io.atomic import atomic_path
 from rp2build.sources import waymo_schema as ws
-from rp2build.sources.records import CAMERA_NAMES, LASER_NAMES
 from rp2build.sources.synthetic.drive import SynthFrame
-from rp2build.sources.synthetic.sensors import GLOBAL_SHUTTER, CameraRig, LidarRig
+from rp2build.sources.synthetic.optics import CAMERA_NAMES, GLOBAL_SHUTTER, LASER_NAMES
+from rp2build.sources.synthetic.sensors import CameraRig, LidarRig
 
 TOP = 1
+#: Waymo's optional ``lidar_camera_projection`` component (``LiDARCameraProjectionComponent``): keys segment,
+#: timestamp, laser; ``range_image_return{1,2}.values`` list<float> (C-order [H, W, 6], integer values) and
+#: ``.shape`` fixed_size_list<int32>[3], pixel-aligned with the ``lidar`` range image.
+LIDAR_CAMERA_PROJECTION = "lidar_camera_projection"
+_LCP = "[LiDARCameraProjectionComponent]"
+LCP_RETURN_VALUES = {r: f"{_LCP}.range_image_return{r}.values" for r in (1, 2)}
+LCP_RETURN_SHAPE = {r: f"{_LCP}.range_image_return{r}.shape" for r in (1, 2)}
+LCP_SCHEMA = pa.schema([
+    (ws.KEY_SEGMENT, pa.string()), (ws.KEY_TIMESTAMP, pa.int64()), (ws.KEY_LASER, pa.int8()),
+    (LCP_RETURN_VALUES[1], pa.list_(pa.float32())), (LCP_RETURN_SHAPE[1], pa.list_(pa.int32(), 3)),
+    (LCP_RETURN_VALUES[2], pa.list_(pa.float32())), (LCP_RETURN_SHAPE[2], pa.list_(pa.int32(), 3)),
+])  # fmt: skip
+#: Every component this writer emits.
+COMPONENTS: tuple[str, ...] = (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS, LIDAR_CAMERA_PROJECTION)
+_SCHEMAS = {**ws.SCHEMAS, LIDAR_CAMERA_PROJECTION: LCP_SCHEMA}
 #: Rows per row group (plain encoding). Camera rows hold ~1 MB JPEGs; LiDAR rows ~5 MB of floats each.
-_ROWS_PER_GROUP = {ws.CAMERA_IMAGE: 16, ws.LIDAR: 4, ws.LIDAR_POSE: 4, ws.LIDAR_SEGMENTATION: 4}
+_ROWS_PER_GROUP = {ws.CAMERA_IMAGE: 16, ws.LIDAR: 4, ws.LIDAR_POSE: 4, ws.LIDAR_SEGMENTATION: 4,
+                   "lidar_camera_projection": 4}
 _WILD_ROWS_PER_GROUP = 3
 _TRANSFORM_COLUMNS = {ws.CI_POSE, ws.CC_EXTRINSIC, ws.LC_EXTRINSIC, ws.VP_WORLD_FROM_VEHICLE}
 
@@ -40,7 +56,7 @@ _TRANSFORM_COLUMNS = {ws.CI_POSE, ws.CC_EXTRINSIC, ws.LC_EXTRINSIC, ws.VP_WORLD_
 def wild_schema(component: str) -> pa.Schema:
     """The schema of a component in the wild encoding."""
     fields = []
-    for f in ws.SCHEMAS[component]:
+    for f in _SCHEMAS[component]:
         if f.name in (ws.KEY_CAMERA, ws.KEY_LASER):
             f = pa.field(f.name, pa.string())
         elif f.name in _TRANSFORM_COLUMNS:
@@ -88,7 +104,7 @@ class _ComponentFile:
         self.component = component
         self.wild = wild
         self.rng = rng
-        self.schema = wild_schema(component) if wild else ws.SCHEMAS[component]
+        self.schema = wild_schema(component) if wild else _SCHEMAS[component]
         self.rows_per_group = _WILD_ROWS_PER_GROUP if wild else _ROWS_PER_GROUP.get(component, 1 << 20)
         self.rows: list[dict] = []
         self.count = 0
@@ -165,7 +181,7 @@ class WaymoSegmentWriter:
 
     def __enter__(self) -> WaymoSegmentWriter:
         self._stack.__enter__()
-        for component in (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS):
+        for component in COMPONENTS:
             self.files[component] = _ComponentFile(self._stack, self.path(component), component, self.wild,
                                                    self._rng)  # fmt: skip
         return self
@@ -187,8 +203,12 @@ class WaymoSegmentWriter:
         flat = np.asarray(mat, np.float64).reshape(16)
         return flat.astype(np.float32) if self.wild else flat
 
-    def write_calibrations(self, rigs: dict[int, CameraRig], lidar: LidarRig) -> None:
-        """The ``camera_calibration`` and ``lidar_calibration`` rows (once per segment)."""
+    def write_calibrations(self, rigs: dict[int, CameraRig], lidar: LidarRig,
+                           directions: dict[int, int] | None = None) -> None:  # fmt: skip
+        """The ``camera_calibration`` and ``lidar_calibration`` rows (once per segment).
+
+        ``directions``: RollingShutterReadOutDirection per camera (default: every camera GLOBAL_SHUTTER).
+        """
         rows = []
         for cam, rig in sorted(rigs.items()):
             row = {ws.KEY_SEGMENT: self.segment, ws.KEY_CAMERA: self._sensor(CAMERA_NAMES, cam)}
@@ -199,7 +219,7 @@ class WaymoSegmentWriter:
             row[ws.CC_EXTRINSIC] = self._transform(ws.CC_EXTRINSIC, rig.vehicle_from_cam)
             row[ws.CC_WIDTH] = rig.width_px
             row[ws.CC_HEIGHT] = rig.height_px
-            row[ws.CC_ROLLING_SHUTTER_DIRECTION] = GLOBAL_SHUTTER
+            row[ws.CC_ROLLING_SHUTTER_DIRECTION] = int((directions or {}).get(cam, GLOBAL_SHUTTER))
             rows.append(row)
         self.files[ws.CAMERA_CALIBRATION].add_many(rows)
         self.files[ws.LIDAR_CALIBRATION].add({
@@ -244,6 +264,14 @@ class WaymoSegmentWriter:
             ws.KEY_LASER: top,
             ws.LP_VALUES: scan.pose_image.astype(np.float32).reshape(-1),
             ws.LP_SHAPE: np.array(scan.pose_image.shape, np.int32),
+        }))  # fmt: skip
+        proj2 = np.zeros_like(frame.projection, np.float32)  # no second returns: no projections
+        self.files[LIDAR_CAMERA_PROJECTION].add(dict(key, **{
+            ws.KEY_LASER: top,
+            LCP_RETURN_VALUES[1]: frame.projection.astype(np.float32).reshape(-1),
+            LCP_RETURN_SHAPE[1]: np.array(frame.projection.shape, np.int32),
+            LCP_RETURN_VALUES[2]: proj2.reshape(-1),
+            LCP_RETURN_SHAPE[2]: np.array(proj2.shape, np.int32),
         }))  # fmt: skip
         if frame.labelled:
             self.files[ws.LIDAR_SEGMENTATION].add(dict(key, **{
