@@ -36,6 +36,11 @@ COMMANDS: dict[str, Command] = {
         "rp2build.sources.synthetic:SynthConfig",
         "rp2build.sources.synthetic:run",
     ),
+    "accuracy": Command(
+        "builds of a synthetic drive against its exact truth: GT pixels and depth, warp, homography, planes (table)",
+        "rp2build.sources.synthetic.accuracy:AccuracyConfig",
+        "rp2build.sources.synthetic.accuracy:run",
+    ),
     "extract": Command(
         "per segment: poses, calibration, the JPEGs of the planned pairs, LiDAR points, stats",
         "rp2build.config:ExtractConfig",
