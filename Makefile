@@ -8,14 +8,19 @@ MINI := build/mini
 MINI_INPUT := $(MINI)/waymo_v2
 MINI_OUT := $(MINI)/dataset
 BENCH := build/bench
+ACCURACY := build/accuracy
+# The named configuration of `make accuracy`: a rolling-shutter FRONT drive at 20 m/s (8 frames, 960x640).
+ACCURACY_SYNTH := --frames 8 --width 960 --height 640 --speed-mps 20 --seed 1 --split training
 
-.PHONY: help setup dataset test lint bench check-shards clean distclean libusb
+.PHONY: help setup dataset test lint bench check-shards accuracy clean distclean libusb
 
 help:
 	@echo "make dataset   set up .venv if missing, build the synthetic mini dataset end to end, verify it"
 	@echo "make test      set up .venv if missing, run the test suite"
 	@echo "make lint      ruff check"
 	@echo "make check-shards  train RPANet and GammaNet on the mini dataset, evaluate against the baselines (minutes)"
+	@echo "make accuracy  build a 20 m/s rolling-shutter synthetic drive twice (shutter auto / global), print the"
+	@echo "               table of both builds against the exact truth (rp2build accuracy; ~2-3 min)"
 	@echo "make bench     time the build of full-resolution synthetic segments against the codec floor"
 	@echo "make clean     remove build outputs; make distclean also removes .venv"
 
@@ -61,6 +66,22 @@ lint: $(STAMP)
 # in build/bench/waymo_v2), built stage by stage and end to end with --workers 1 and 2, against the codec floor.
 bench: $(STAMP)
 	$(BIN)/python -m rp2build.bench --root $(BENCH) --segments 2 --frames 40 --repeat 3
+
+# The synthetic drive is written once (synth keeps complete segments); both builds are redone every time.
+# `shutter` is the [build_samples] switch of the rolling-shutter builder; a build without it is global-shutter.
+accuracy: $(STAMP)
+	$(BIN)/rp2build synth --out $(ACCURACY)/waymo_v2 $(ACCURACY_SYNTH) --no-progress
+	rm -rf $(ACCURACY)/auto $(ACCURACY)/global
+	@for s in auto global; do \
+	  if $(BIN)/python -c "import dataclasses as d, rp2build.config as c, sys; \
+	      sys.exit('shutter' not in {f.name for f in d.fields(c.BuildSamplesConfig)})"; then \
+	    sed "s/^\[build_samples\]/[build_samples]\nshutter = \"$$s\"/" pipelines/accuracy.toml > $(ACCURACY)/$$s.toml; \
+	  else cp pipelines/accuracy.toml $(ACCURACY)/$$s.toml; echo "($$s: this builder has no shutter switch)"; fi; \
+	  $(BIN)/rp2build run --input $(ACCURACY)/waymo_v2 --out $(ACCURACY)/$$s --config $(ACCURACY)/$$s.toml \
+	    > $(ACCURACY)/$$s.log 2>&1 || { tail -20 $(ACCURACY)/$$s.log; exit 1; }; \
+	done
+	$(BIN)/rp2build accuracy --truth $(ACCURACY)/waymo_v2 --data $(ACCURACY)/auto $(ACCURACY)/global \
+	  --labels 'shutter = "auto"' 'shutter = "global"' --json-out $(ACCURACY)/accuracy.json
 
 clean:
 	rm -rf build .pytest_cache .ruff_cache

@@ -17,10 +17,11 @@ from rp2build.sources import waymo_schema as ws
 from rp2build.sources.synthetic import SynthConfig, load_truth, raycast, raycast_depth, resolve_segments, run
 from rp2build.sources.synthetic.drive import Drive
 from rp2build.sources.synthetic.sensors import camera_rig
+from rp2build.sources.synthetic.waymo_writer import LCP_RETURN_VALUES, LCP_SCHEMA, LIDAR_CAMERA_PROJECTION
 from rp2build.sources.waymo_v2 import WaymoV2Dataset
 
 SMALL = dict(width=192, height=128, progress=False)
-COMPONENTS = (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS)
+COMPONENTS = (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS)  # + lidar_camera_projection (LCP_SCHEMA)
 
 
 def digest(root: Path) -> dict[str, str]:
@@ -35,10 +36,10 @@ def frames_of(root: Path, split: str, segment: str, cameras=(1,)):
 
 @pytest.fixture(scope="module")
 def plain(tmp_path_factory):
-    """6 frames (labelled: 0 and 5), FRONT + FRONT_LEFT, 10 m/s, graded road, moving cars."""
+    """6 frames (labelled: 0 and 5), FRONT + FRONT_LEFT, 10 m/s, graded road, moving cars, global shutter."""
     root = tmp_path_factory.mktemp("plain")
     cfg = SynthConfig(out=str(root), frames=6, cameras=(1, 2), speed_mps=10.0, grade_percent=4.0,
-                      cross_slope_percent=-1.5, pedestrians=6, seed=7, **SMALL)  # fmt: skip
+                      cross_slope_percent=-1.5, pedestrians=6, seed=7, global_shutter=True, **SMALL)  # fmt: skip
     (seg,) = run(cfg)
     return root, seg, cfg
 
@@ -58,14 +59,17 @@ def fast(tmp_path_factory):
 def test_files_exist_with_exactly_the_declared_schemas(plain):
     root, seg, cfg = plain
     assert re.fullmatch(r"\d{19,20}_\d{4}_000_\d{4}_000", seg.segment)
-    for component in COMPONENTS:
+    schemas = {**ws.SCHEMAS, LIDAR_CAMERA_PROJECTION: LCP_SCHEMA}
+    for component in (*COMPONENTS, LIDAR_CAMERA_PROJECTION):
         path = root / "training" / component / f"{seg.segment}.parquet"
         schema = pq.read_schema(path)
-        assert schema.equals(ws.SCHEMAS[component]), (component, schema)
-        assert str(schema) == str(ws.SCHEMAS[component])  # field names of lists too ("item")
-    rows = {c: pq.ParquetFile(root / "training" / c / f"{seg.segment}.parquet").metadata.num_rows for c in COMPONENTS}
+        assert schema.equals(schemas[component]), (component, schema)
+        assert str(schema) == str(schemas[component])  # field names of lists too ("item")
+    rows = {c: pq.ParquetFile(root / "training" / c / f"{seg.segment}.parquet").metadata.num_rows
+            for c in (*COMPONENTS, LIDAR_CAMERA_PROJECTION)}  # fmt: skip
     assert rows == {"camera_image": 12, "camera_calibration": 2, "lidar": 6, "lidar_calibration": 1,
-                    "lidar_pose": 6, "vehicle_pose": 6, "lidar_segmentation": 2, "stats": 6}  # fmt: skip
+                    "lidar_pose": 6, "vehicle_pose": 6, "lidar_segmentation": 2, "stats": 6,
+                    "lidar_camera_projection": 6}  # fmt: skip
     assert (root / "training" / "truth" / f"{seg.segment}.npz").is_file()
     assert (root / "training" / "truth" / f"{seg.segment}.json").is_file()
     lid = pq.read_table(root / "training" / "lidar" / f"{seg.segment}.parquet").slice(0, 1).to_pylist()[0]
@@ -77,7 +81,7 @@ def test_calibration_is_the_real_front_camera_scaled():
     rig = camera_rig(1, 960, 640)
     assert rig.f_u_px == pytest.approx(2044.5 / 2) and rig.f_v_px == pytest.approx(2044.5 / 2)
     assert (rig.c_u_px, rig.c_v_px) == pytest.approx((949.6 / 2, 633.2 / 2))
-    assert rig.intrinsics.cx == pytest.approx(949.6 / 2 - 0.5)
+    assert rig.model.K_centre[0, 2] == pytest.approx(949.6 / 2 - 0.5)
     assert rig.distortion.tolist() == [0.0404, -0.330, 0.00104, -0.00157, 0.0]
     assert rig.vehicle_from_cam[:3, 3].tolist() == [1.54, -0.02, 2.115]
     assert camera_rig(4, 960, 640).height_px == 443  # SIDE cameras keep 1920 x 886
@@ -305,3 +309,177 @@ def test_mini_preset_reaches_every_scene_and_has_a_car_standing_still():
 def test_bad_options_raise_config_error(bad):
     with pytest.raises(ConfigError):
         resolve_segments(SynthConfig(**bad))
+
+
+# --- rolling shutter (FRONT, the default) --------------------------------------------------------------------------
+
+RS = dict(width=384, height=256, progress=False)
+
+
+@pytest.fixture(scope="module")
+def rolling(tmp_path_factory):
+    """3 frames at 20 m/s on a curve with moving cars, FRONT rolling shutter (the default timing)."""
+    root = tmp_path_factory.mktemp("rolling")
+    cfg = SynthConfig(out=str(root), frames=3, speed_mps=20.0, moving_cars=2, seed=5, **RS)
+    (seg,) = run(cfg)
+    return root, seg, cfg
+
+
+def _camera_rows(root: Path, segment: str) -> list[dict]:
+    return pq.read_table(root / "training" / "camera_image" / f"{segment}.parquet").to_pylist()
+
+
+def test_rolling_shutter_is_written_with_the_real_front_timing(rolling, plain):
+    root, seg, _ = rolling
+    cal = pq.read_table(root / "training" / "camera_calibration" / f"{seg.segment}.parquet").to_pylist()[0]
+    assert cal[ws.CC_ROLLING_SHUTTER_DIRECTION] == 2  # LEFT_TO_RIGHT
+    for row in _camera_rows(root, seg.segment):
+        t = row[ws.KEY_TIMESTAMP] / 1e6
+        trig, done, sh = row[ws.CI_TRIGGER_TIME], row[ws.CI_READOUT_DONE_TIME], row[ws.CI_SHUTTER]
+        assert (trig - t, sh, done - trig - sh, row[ws.CI_POSE_TIMESTAMP] - t) == pytest.approx(
+            (0.027, 0.00256, 0.04395, 0.0524), abs=2e-7)  # fmt: skip
+    proot, pseg, _ = plain  # --global-shutter: today's model
+    pcal = pq.read_table(proot / "training" / "camera_calibration" / f"{pseg.segment}.parquet").to_pylist()
+    assert {c[ws.CC_ROLLING_SHUTTER_DIRECTION] for c in pcal} == {5}
+    row = _camera_rows(proot, pseg.segment)[0]
+    assert row[ws.CI_POSE_TIMESTAMP] - row[ws.KEY_TIMESTAMP] / 1e6 == pytest.approx(0.045, abs=1e-6)
+    assert row[ws.CI_READOUT_DONE_TIME] - row[ws.CI_TRIGGER_TIME] == pytest.approx(row[ws.CI_SHUTTER], abs=1e-7)
+    assert resolve_segments(SynthConfig(preset="mini"))[0].rolling_shutter  # make dataset: rolling shutter
+    assert not resolve_segments(SynthConfig(format="mcap"))[0].rolling_shutter  # MCAP carries no shutter model
+
+
+def test_velocities_are_written_as_waymo_does(rolling):
+    """linear_velocity in world axes, angular_velocity in vehicle axes, both at pose_timestamp."""
+    root, seg, _ = rolling
+    truth = load_truth(root, "training", seg.segment)
+    h = 1e-4
+    for i, row in enumerate(_camera_rows(root, seg.segment)):
+        tau = truth.frame_tau_s(i) + truth.camera_timing(1).pose_s
+        lfv = truth.ego_local_from_vehicle(np.array([tau - h, tau, tau + h]))
+        v = np.array([row[c] for c in ws.CI_VEL_LINEAR])
+        w = np.array([row[c] for c in ws.CI_VEL_ANGULAR])
+        assert np.allclose(v, (lfv[2, :3, 3] - lfv[0, :3, 3]) / (2 * h), atol=2e-4)  # float32 column
+        # R(t + dt) = R(t) Exp(dt [w]x): body-axes rotation rate, by a different difference than the writer's
+        d = lfv[1, :3, :3].T @ lfv[2, :3, :3]
+        w_fd = np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]]) / (2 * h)
+        assert np.abs(w - w_fd).max() < 1e-4
+        assert np.abs(w - lfv[1, :3, :3] @ w).max() > 5e-3  # world axes would differ (heading ~45 degrees)
+        assert np.array_equal(truth.camera_world_from_vehicle(1)[i], np.asarray(row[ws.CI_POSE]).reshape(4, 4))
+
+
+def test_each_raw_column_is_exposed_from_its_own_pose(rolling, monkeypatch):
+    """Column i of the rolling-shutter image equals column i of a global image taken at column i's time."""
+    from rp2build.sources.synthetic import render as render_mod
+
+    root, seg, cfg = rolling
+    drive = Drive(resolve_segments(cfg)[0])
+    monkeypatch.setattr(render_mod.CameraRenderer, "_develop", lambda self, radiance, rng: radiance)
+    rs = drive.render_camera(1, 1)
+    row = _camera_rows(root, seg.segment)[1]
+    t_frame = row[ws.KEY_TIMESTAMP] / 1e6
+    t0 = row[ws.CI_TRIGGER_TIME] + row[ws.CI_SHUTTER] / 2 - t_frame
+    readout = row[ws.CI_READOUT_DONE_TIME] - row[ws.CI_TRIGGER_TIME] - row[ws.CI_SHUTTER]
+    renderer = drive._renderers[1]
+    w = drive.rigs[1].width_px
+    for col in (0, w // 3, w - 1):
+        tau = drive.tau_s(row[ws.KEY_TIMESTAMP]) + t0 + readout * (col + 0.5) / w  # GEOMETRY.md, column centre
+        objects = drive.objects_from_local_at(tau)
+        gs = renderer.render(drive.ego.local_from_body(tau)[0], objects, np.random.default_rng(0))
+        assert np.abs(gs[:, col] - rs[:, col]).max() < 1e-4
+    # and it is not one pose: the first column differs from a global image at the last column's time
+    assert np.abs(gs[:, 0] - rs[:, 0]).max() > 1e-2
+
+
+def test_raycast_raw_sees_what_each_column_sees(rolling):
+    """The truth's per-pixel-time ray cast puts LiDAR road points where its own capture says."""
+    root, seg, _ = rolling
+    truth = load_truth(root, "training", seg.segment)
+    model = truth.camera_model(1)
+    yy, xx = np.mgrid[0 : model.height_px, 0 : model.width_px] + 0.5
+    pts, depth, labels = truth.raycast_raw(0, 1, xx.ravel(), yy.ravel())
+    road = np.isin(labels, (18, 19))
+    assert road.mean() > 0.2 and np.abs(truth.plane(0).height_of(pts[road])).max() < 2e-3
+    cap = truth.capture(0, 1, pts[road])  # the hit point is captured at its own pixel and time
+    assert cap.valid.mean() > 0.99
+    assert np.abs(cap.x_px[cap.valid] - xx.ravel()[road][cap.valid]).max() < 1e-3
+    assert np.abs(cap.depth_m[cap.valid] - depth[road][cap.valid]).max() < 1e-4
+    t_pix = truth.pixel_time_s(1, cap.x_px, cap.y_px)
+    assert np.abs(t_pix[cap.valid] - cap.t_s[cap.valid]).max() < 1e-9  # identity 6
+
+
+def test_lidar_camera_projection_is_the_capture_found_by_dense_search(rolling):
+    root, seg, _ = rolling
+    truth = load_truth(root, "training", seg.segment)
+    frame = frames_of(root, "training", seg.segment)[2]
+    lid = pq.read_table(root / "training" / "lidar" / f"{seg.segment}.parquet").to_pylist()[2]
+    rng_img = np.asarray(lid[ws.L_RETURN_VALUES[1]], np.float32).reshape(64, 2650, 4)[..., 0]
+    proj_row = pq.read_table(root / "training" / LIDAR_CAMERA_PROJECTION / f"{seg.segment}.parquet").to_pylist()[2]
+    proj = np.asarray(proj_row[LCP_RETURN_VALUES[1]], np.float32).reshape(64, 2650, 6)
+    assert np.all(proj[rng_img <= 0] == 0) and np.all(np.asarray(proj_row[LCP_RETURN_VALUES[2]]) == 0)
+    flat = np.flatnonzero(rng_img.reshape(-1) > 0)  # reader order: return-1 pixels in C order
+    assert frame.lidar.points_vehicle.shape[0] == flat.size
+    wfv = frame.world_from_vehicle
+    world = frame.lidar.points_vehicle @ wfv[:3, :3].T + wfv[:3, 3]
+    p = proj.reshape(-1, 6)[flat]
+    seen = p[:, 0] == 1
+    assert seen.sum() > 2000 and np.all(p[:, 3] == 0)  # one camera: no second projection
+    # Independent solve: scan the readout on a dense time grid (one exact pose per step), then interpolate.
+    model = truth.camera_model(1)
+    grid = np.linspace(-0.04, 0.02, 601)  # relative to pose_timestamp; the readout spans ~-0.024 .. +0.020
+    wfo = truth.camera_world_from_optical_at(2, 1, grid)
+    X = world[seen]
+    g_prev = x_prev = None
+    x_star = np.full(X.shape[0], np.nan)
+    y_star = np.full(X.shape[0], np.nan)
+    for k, t in enumerate(grid):
+        q = (X - wfo[k, :3, 3]) @ wfo[k, :3, :3]
+        x, y, _ = model.project(q)
+        g = truth.pixel_time_s(1, x, y) - t
+        if g_prev is not None:
+            cross = (g_prev > 0) & (g <= 0)
+            a = g_prev[cross] / (g_prev[cross] - g[cross])
+            x_star[cross] = x_prev[0][cross] + a * (x[cross] - x_prev[0][cross])
+            y_star[cross] = x_prev[1][cross] + a * (y[cross] - x_prev[1][cross])
+        g_prev, x_prev = g, (x, y)
+    dx = x_star - (p[seen, 1] + 0.5)  # the stored integer is the pixel containing the capture
+    dy = y_star - (p[seen, 2] + 0.5)
+    assert np.isfinite(dx).all() and np.abs(dx).max() <= 0.5 + 1e-3 and np.abs(dy).max() <= 0.5 + 1e-3
+    # a global-shutter projection (the pose at pose_timestamp) is pixels off at 20 m/s
+    wfo0 = truth.camera_world_from_optical_at(2, 1, np.zeros(1))[0]
+    xg, _, _ = model.project((X - wfo0[:3, 3]) @ wfo0[:3, :3])
+    assert np.percentile(np.abs(xg - x_star), 95) > 1.5
+
+
+def test_capture_with_a_global_shutter_is_the_pose_time_projection(rolling):
+    root, seg, _ = rolling
+    truth = load_truth(root, "training", seg.segment)
+    rng = np.random.default_rng(0)
+    wfo = truth.camera_world_from_optical_at(1, 1, np.zeros(1))[0]
+    pts = wfo[:3, :3] @ np.column_stack([rng.uniform(-8, 8, 500), rng.uniform(-3, 3, 500),
+                                         rng.uniform(4, 60, 500)]).T  # fmt: skip
+    pts = pts.T + wfo[:3, 3]
+    rs = truth.capture(1, 1, pts)
+    assert rs.valid.mean() > 0.5
+    assert np.abs(truth.pixel_time_s(1, rs.x_px, rs.y_px) - rs.t_s)[rs.valid].max() < 1e-9
+    timing = truth.camera_timing(1)
+    truth.arrays["camera_FRONT_timing"] = np.array([5, timing.shutter_s, timing.trigger_s, 0.0, timing.pose_s])
+    gs = truth.capture(1, 1, pts)
+    x, y, z = truth.camera_model(1).project((pts - wfo[:3, 3]) @ wfo[:3, :3])
+    assert np.abs(gs.x_px - x)[gs.valid].max() < 1e-9 and np.all(gs.t_s == 0.0)
+    assert np.abs(rs.x_px - gs.x_px)[rs.valid & gs.valid].max() > 1.0
+
+
+def test_own_camera_model_round_trips_and_rejects_the_fold():
+    model = camera_rig(1, 1920, 1280).model
+    rays = model.pixel_centre_rays()
+    x, y, z = model.project(rays.reshape(-1, 3))
+    yy, xx = np.mgrid[0:1280, 0:1920] + 0.5
+    assert np.abs(x - xx.ravel()).max() < 1e-8 and np.abs(y - yy.ravel()).max() < 1e-8
+    far = np.array([[3.0, 0.0, 1.0]])  # beyond the radius where k2 = -0.33 folds the image back
+    assert np.isnan(model.project(far)[0]).all()
+    # the TOP lidar's mid-sweep column looks forward (vehicle azimuth 0), the first one backwards
+    lidar = Drive(resolve_segments(SynthConfig(**SMALL))[0]).lidar
+    dirs = lidar.directions_lidar[32] @ lidar.vehicle_from_lidar[:3, :3].T
+    az = np.arctan2(dirs[:, 1], dirs[:, 0])
+    assert abs(az[1325]) < 2 * np.pi / 2650 and abs(abs(az[0]) - np.pi) < 2 * np.pi / 2650
+    assert az[662] == pytest.approx(np.pi / 2, abs=2 * np.pi / 2650)  # a quarter sweep: left

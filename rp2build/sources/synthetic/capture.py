@@ -56,7 +56,8 @@ def optical_points(local_from_vehicle: Callable[[np.ndarray], np.ndarray], vehic
 
 
 def capture(local_from_vehicle: Callable[[np.ndarray], np.ndarray], vehicle_from_cam: np.ndarray,
-            model: CameraModel, timing: ShutterTiming, frame_tau_s: float, points_local: np.ndarray) -> Capture:  # fmt: skip
+            model: CameraModel, timing: ShutterTiming, frame_tau_s: float,
+            points_local: np.ndarray) -> Capture:  # fmt: skip
     """Capture static points by one image (see the module docstring).
 
     Args:

@@ -221,11 +221,15 @@ class Mover:
         return out
 
     def linear_velocity(self, tau_s: np.ndarray | float) -> np.ndarray:
-        """(N, 3) float64 velocity of the body origin in ``local`` (= ``world`` axes), m/s."""
+        """(N, 3) float64 velocity of the body origin in ``local`` (= ``world`` axes), m/s.
+
+        ``speed_mps`` is the rate of the centre-line arc length; at ``lateral_m`` to the left of the centre line
+        of a curve (curvature ``k``) the body moves at ``speed (1 - k lateral)``.
+        """
         tau = np.atleast_1d(np.asarray(tau_s, np.float64))
         h = self.route.heading(self.s_at(tau))
         g = self.route.plane
-        v = self.speed_mps
+        v = self.speed_mps * (1.0 - self.route.curvature_per_m * self.lateral_m)
         return np.stack([v * np.cos(h), v * np.sin(h), v * (g.grad_x * np.cos(h) + g.grad_y * np.sin(h))], -1)
 
     def angular_velocity(self, tau_s: np.ndarray | float, step_s: float = 1e-4) -> np.ndarray:

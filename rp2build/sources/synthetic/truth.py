@@ -162,8 +162,8 @@ class SegmentTruth:
         """(N, 4, 4) exact ``world_from_optical`` at times (N,) relative to the image's ``pose_timestamp``."""
         t = np.atleast_1d(np.asarray(times_s, np.float64))
         tau = self.frame_tau_s(frame) + self.camera_timing(camera).pose_s + t
-        lfo = np.einsum("nij,jk->nik", self.ego_local_from_vehicle(tau),
-                        self.arrays[f"camera_{CAMERA_NAMES[camera]}_vehicle_from_cam"] @ cam_from_optical())  # fmt: skip
+        vfo = self.arrays[f"camera_{CAMERA_NAMES[camera]}_vehicle_from_cam"] @ cam_from_optical()
+        lfo = np.einsum("nij,jk->nik", self.ego_local_from_vehicle(tau), vfo)
         lfo[:, :3, 3] += self.world_from_local[:3, 3]
         return lfo
 
