@@ -32,7 +32,8 @@ from rp2build.sources.synthetic.mcap_writer import FOXGLOVE, ROS2, ROS2_BASE_HEI
 from rp2build.sources.waymo_v2 import WaymoV2Dataset
 from rp2build.stages import build_samples, extract, fit_planes, verify
 
-DRIVE = dict(frames=6, width=320, height=214, grade_percent=3.0, cross_slope_percent=1.5, seed=7, progress=False)
+DRIVE = dict(frames=6, width=320, height=214, grade_percent=3.0, cross_slope_percent=1.5, seed=7, progress=False,
+             global_shutter=True)  # the MCAP recording carries no shutter model: compare like with like
 EVERY_PAIR = SamplingConfig(pairs_training=0, pairs_validation=0)
 CROP, RESIZE = (0, 22, 320, 192), (320, 192)
 #: Exposure of the FRONT camera after the sweep start (the Waymo frame timestamp), microseconds.

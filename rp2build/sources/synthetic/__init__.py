@@ -2,7 +2,8 @@
 
 ``run(SynthConfig(...))`` writes, per segment, ``ROOT/<split>/<component>/<segment>.parquet`` for
 ``camera_image``, ``camera_calibration``, ``lidar``, ``lidar_calibration``, ``lidar_pose``, ``vehicle_pose``,
-``lidar_segmentation`` and ``stats`` (declared types of ``waymo_schema.SCHEMAS``; ``wild=True`` for the
+``lidar_segmentation``, ``stats`` (declared types of ``waymo_schema.SCHEMAS``) and ``lidar_camera_projection``
+(``waymo_writer.LCP_SCHEMA``; ``wild=True`` for the
 variations found in the wild, see ``waymo_writer``), and the truth ``ROOT/<split>/truth/<segment>.npz`` +
 ``.json`` (``load_truth``; arrays listed in ``truth``). Files are byte-identical for the same config and seed.
 
@@ -20,10 +21,19 @@ Conventions (every module repeats the ones it relies on):
 - Time: 10 Hz. ``key.frame_timestamp_micros`` is the start of the TOP sweep; column ``c`` of the 64 x 2650 range
   image fires ``(c + 0.5) / 2650 * 100 ms`` later from its own pose (``lidar_pose``, per pixel, float32
   roll/pitch/yaw/x/y/z, ``R = Rz(yaw) Ry(pitch) Rx(roll)``); ``vehicle_pose`` is at +50 ms (mid-sweep);
-  cameras are exposed when the sweep crosses their axis minus 5 ms (FRONT +45 ms) and their
-  ``pose.transform`` is the pose at that ``pose_timestamp``. Cameras are global-shutter
-  (``rolling_shutter_direction`` = 5 GLOBAL_SHUTTER; ``trigger = pose_timestamp - shutter / 2``,
-  ``readout_done = trigger + shutter``, so the readout time ``readout_done - trigger - shutter`` is 0).
+  FRONT is rolling-shutter by default with the real timing (``rolling_shutter_direction`` = 2 LEFT_TO_RIGHT,
+  trigger +27.0 ms, shutter 2.56 ms, readout 43.95 ms, ``pose_timestamp`` +52.4 ms; raw column ``i`` exposed at
+  ``trigger + shutter / 2 + readout * (i + 0.5) / W`` from the exact trajectory pose at that time, moving cars
+  at that time too). The other cameras, FRONT with ``global_shutter``, and MCAP recordings are global-shutter
+  (5 GLOBAL_SHUTTER), exposed when the sweep crosses their axis minus 5 ms (FRONT +45 ms), ``trigger =
+  pose_timestamp - shutter / 2``, ``readout_done = trigger + shutter``. ``pose.transform`` is the pose at
+  ``pose_timestamp``; ``linear_velocity`` (world axes) and ``angular_velocity`` (vehicle axes) are taken there.
+- ``lidar_camera_projection`` (TOP, both returns, pixel-aligned with ``lidar``): per range-image pixel the
+  first and second camera that capture the stored point (camera, x, y; 0 = none), x, y the index of the raw
+  pixel that contains the capture (``floor`` of the edge-origin position), from the generator's own
+  rolling-shutter capture (``capture``; secant/bisection on the true trajectory).
+- Conventions are the generator's own (``optics``: edge-origin pixels, OpenCV distortion, pixel time, LiDAR
+  column azimuths from the firing model): it imports none of the reader's camera or range-image code.
 - Motion: constant speed along the route (``speed_mps`` = 0: the car stands still and every pose is identical),
   suspension pitch ~0.3-0.5 degrees and roll ~0.2-0.35 degrees at ~1 Hz while moving.
 - Cameras: the real FRONT model (f = 2044.5 px, c = (949.6, 633.2), k1 = 0.0404, k2 = -0.330, p1 = 0.00104,
@@ -43,8 +53,9 @@ Conventions (every module repeats the ones it relies on):
   ``raycast(..., time_s=t)`` places them at time ``t`` (LiDAR sees each at its column's firing time).
 
 Public API: :class:`SynthConfig`, :func:`run`, :class:`SyntheticSegment`, :func:`load_truth`,
-:class:`SegmentTruth`, :func:`raycast_depth`, :func:`raycast`; :class:`Drive` (format-independent frames for
-other writers).
+:class:`SegmentTruth` (exact capture: ``camera_world_from_optical_at``, ``capture``, ``stored_pixels``,
+``raw_of_stored``, ``raycast_raw``), :func:`raycast_depth`, :func:`raycast`; :class:`Drive` (format-independent
+frames for other writers); ``accuracy`` (``rp2build accuracy``: builds against the truth).
 """
 
 from rp2build.sources.synthetic.config import SegmentSpec, SynthConfig, resolve_segments

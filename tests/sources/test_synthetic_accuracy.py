@@ -1,0 +1,94 @@
+"""``rp2build accuracy`` on a tiny synthetic build: exact figures for a clean build, large ones for a corrupted one."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from rp2build.cli import main
+from rp2build.sources.synthetic import SynthConfig, run
+from rp2build.sources.synthetic.accuracy import measure_build
+
+PIPELINE = """
+[sampling]
+source_offset = 1
+pairs_training = 0
+pairs_validation = 0
+min_baseline_m = 0.2
+cameras = [1]
+
+[extract]
+splits = ["training"]
+lasers = [1]
+
+[fit_planes]
+ahead_m = [3.0, 40.0]
+lateral_m = 10.0
+seed = 0
+
+[build_samples]
+crop = [0, 32, 320, 160]
+resize = [320, 160]
+interpolation = "lanczos"
+image_format = "png"
+plane = "lidar"
+"""
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """A global-shutter drive (2 frames, 320x192, 15 m/s) built once: one sample."""
+    from rp2build.stages.pipeline import RunConfig
+    from rp2build.stages.pipeline import run as run_pipeline
+
+    root = tmp_path_factory.mktemp("acc")
+    run(SynthConfig(out=str(root / "in"), frames=2, width=320, height=192, speed_mps=15.0, moving_cars=0, seed=4,
+                    global_shutter=True, progress=False))  # fmt: skip
+    (root / "p.toml").write_text(PIPELINE)
+    run_pipeline(RunConfig(input=str(root / "in"), out=str(root / "out"), config=str(root / "p.toml")))
+    return root
+
+
+def _corrupt(src: Path, dst: Path, du_px: float, roll_px: int) -> None:
+    """A copy of a build whose GT u is shifted by ``du_px`` and whose warped source is rolled by ``roll_px``."""
+    shutil.copytree(src, dst)
+    for shard in (dst / "samples").rglob("*.parquet"):
+        table = pq.read_table(shard)
+        u = [[x + du_px for x in row] for row in table.column("gt_u_px").to_pylist()]
+        warped = []
+        for data in table.column("image_source_warped").to_pylist():
+            img = np.roll(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), roll_px, axis=1)
+            warped.append(cv2.imencode(".png", img)[1].tobytes())
+        i = table.schema.get_field_index("gt_u_px")
+        table = table.set_column(i, table.schema.field(i), pa.array(u, table.schema.field(i).type))
+        j = table.schema.get_field_index("image_source_warped")
+        table = table.set_column(j, table.schema.field(j), pa.array(warped, pa.binary()))
+        pq.write_table(table, shard)
+
+
+def test_clean_build_is_exact_and_a_corrupted_one_is_not(built, tmp_path):
+    clean = measure_build(built / "out", built / "in")
+    assert clean["samples"] == 1 and clean["gt_points"] > 300 and clean["gt_matched_share"] > 0.99
+    assert clean["gt_px_p95"] < 0.01 and clean["gt_depth_median_abs_mm"] < 0.1
+    assert clean["road_blocks"] >= 10 and clean["road_warp_p95_px"] < 0.1
+    assert clean["homography_vs_truth_road_p95_px"] < 0.01
+    assert clean["gt_off_truth_depth_share"] < 0.02
+    assert clean["plane_normal_labelled_max_deg"] < 0.05 and clean["camera_height_labelled_max_mm"] < 5
+    _corrupt(built / "out", tmp_path / "bad", 0.3, 1)
+    bad = measure_build(tmp_path / "bad", built / "in")
+    assert 0.25 < bad["gt_px_p95"] < 0.35
+    assert bad["road_warp_p95_px"] > 0.7
+
+
+def test_cli_prints_one_table(built, capsys):
+    assert main(["accuracy", "--data", str(built / "out"), str(built / "out"), "--truth", str(built / "in"),
+                 "--labels", "a", "b", "--max-samples", "1"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert out.startswith("| figure | a | b |") and "GT px vs exact capture, p95 (px)" in out
+    assert "road alignment of image_source_warped" in out and "plane normal" in out
