@@ -40,8 +40,15 @@ class SamplingConfig:
     """
 
     source_offset: int = _f(1, "source frame = target frame index minus this (1: s = t - 1; negative: a later frame)")
-    pairs_training: int = _f(16, "pairs per segment of the training split, evenly spaced; 0 keeps every pair")
-    pairs_validation: int = _f(7, "pairs per segment of the validation split (and testing); 0 keeps every pair")
+    spacing: Literal["count", "stride"] = _f(
+        "count", "count: pairs_* pairs per segment, evenly spaced; stride: one pair every stride_* usable pairs"
+    )
+    pairs_training: int = _f(16, "spacing = count: pairs per segment of the training split; 0 keeps every pair")
+    pairs_validation: int = _f(7, "spacing = count: pairs per segment of validation (and testing); 0 keeps every pair")
+    stride_training: float = _f(
+        12.125, "spacing = stride: usable pairs per sample in the training split (may be fractional; <= 1 keeps all)"
+    )
+    stride_validation: float = _f(31.1, "spacing = stride: the same for validation (and testing)")
     min_baseline_m: float = _f(0.2, "skip pairs whose camera centres are closer than this (metres)")
     cameras: tuple[int, ...] = _f((1,), "Waymo CameraName ids (FRONT=1 ... SIDE_RIGHT=5); each its own samples")
 

@@ -11,6 +11,8 @@ of a frame is the translation of ``world_from_vehicle @ vehicle_from_cam``, with
 
 from __future__ import annotations
 
+import math
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -85,6 +87,39 @@ def pairs_wanted(split: str, cfg: SamplingConfig) -> int:
     return cfg.pairs_training if split == "training" else cfg.pairs_validation
 
 
+def stride_wanted(split: str, cfg: SamplingConfig) -> float:
+    """The stride of a split under ``spacing = "stride"``: ``stride_training`` for ``training``,
+    ``stride_validation`` for every other split."""
+    return cfg.stride_training if split == "training" else cfg.stride_validation
+
+
+def segment_phase(segment: str) -> float:
+    """A fixed phase in [0, 1) of a segment's stride, from its name (CRC-32: the same on every machine and run).
+
+    Spreading the phases over the segments makes the mean count per segment exactly ``usable / stride``: a
+    common phase would give every 198-pair segment the same whole count, 16 or 17 (-2.0 % or +4.1 % of the
+    paper's 13,030 at the paper's 16.33 per segment).
+    """
+    return zlib.crc32(segment.encode()) / 2.0**32
+
+
+def strided(count: int, stride: float, phase: float = 0.0) -> list[int]:
+    """Indices ``floor((phase + i) * stride)`` for ``i = 0, 1, ...`` below ``count``: one item every ``stride``
+    items, uniformly over the sequence (every index when ``stride <= 1``).
+
+    The count is ``ceil(count / stride - phase)``, on average over phases ``count / stride``.
+    """
+    if count <= 0:
+        return []
+    if stride <= 1.0:
+        return list(range(count))
+    if not 0.0 <= phase < 1.0:
+        raise ShapeError(f"phase: must be in [0, 1), got {phase}")
+    n = max(0, math.ceil(count / stride - phase))
+    idx = np.floor((phase + np.arange(n)) * stride).astype(np.int64)
+    return sorted({int(i) for i in idx if 0 <= i < count})
+
+
 def evenly_spaced(count: int, wanted: int) -> list[int]:
     """Indices of ``wanted`` items evenly spaced over ``count`` (first and last included; 0: all).
 
@@ -117,6 +152,7 @@ def plan_pairs(
     *,
     camera: int = 1,
     unusable_targets: Mapping[int, str] | None = None,
+    phase: float = 0.0,
 ) -> Plan:
     """Plan the pairs of one camera of a segment.
 
@@ -124,8 +160,9 @@ def plan_pairs(
     A candidate is skipped (and counted) when the pose of its target or source is missing or not finite
     (``invalid_pose``), when the target is in ``unusable_targets`` (counted under the reason given there), or
     when the camera centres of target and source are closer than ``min_baseline_m`` (``too_little_baseline``).
-    Among the remaining candidates, ``N`` evenly spaced by index are chosen (:func:`evenly_spaced`,
-    ``N = pairs_wanted(split, cfg)``, 0 keeps all).
+    Among the remaining (usable) candidates, ``spacing = "count"`` chooses ``N`` evenly spaced by index
+    (:func:`evenly_spaced`, ``N = pairs_wanted(split, cfg)``, 0 keeps all); ``spacing = "stride"`` one every
+    ``stride_wanted(split, cfg)`` from ``phase`` on (:func:`strided`; the paper's uniform sampling of each sequence).
 
     Args:
         frame_timestamps: timestamps (µs) of every frame of the segment; sorted here.
@@ -136,6 +173,7 @@ def plan_pairs(
         cfg: the sampling config.
         camera: CameraName id written into the pairs.
         unusable_targets: ``timestamp_us -> reason`` of frames that cannot be targets (e.g. ``no_lidar``).
+        phase: where the stride starts, in [0, 1) of a stride (:func:`segment_phase` of the segment).
 
     Returns:
         The plan of this camera; pairs sorted by target time.
@@ -172,7 +210,10 @@ def plan_pairs(
             valid.append(Pair(int(camera), stamps[ti], stamps[si]))
             continue
         skipped[reason] = skipped.get(reason, 0) + 1
-    chosen = [valid[i] for i in evenly_spaced(len(valid), pairs_wanted(split, cfg))]
+    if cfg.spacing == "stride":
+        chosen = [valid[i] for i in strided(len(valid), stride_wanted(split, cfg), phase)]
+    else:
+        chosen = [valid[i] for i in evenly_spaced(len(valid), pairs_wanted(split, cfg))]
     return Plan(pairs=chosen, skipped=dict(sorted(skipped.items())), candidates=max(0, hi - lo))
 
 

@@ -143,3 +143,58 @@ def test_nearest_labelled_prefers_the_earlier_on_a_tie():
     assert nearest_labelled(160, [100, 200]) == 200
     assert nearest_labelled(200, [100, 200]) == 200
     assert nearest_labelled(5, []) is None
+
+
+# --- uniform sampling by stride (the paper's sample counts) -------------------------------------------------
+
+
+def test_strided_takes_one_every_stride_from_the_phase():
+    from rp2build.plan import strided
+
+    assert strided(10, 3.0) == [0, 3, 6, 9]
+    assert strided(10, 3.0, 0.5) == [1, 4, 7]  # floor(1.5), floor(4.5), floor(7.5)
+    assert strided(10, 2.5) == [0, 2, 5, 7]
+    assert strided(5, 1.0) == [0, 1, 2, 3, 4] and strided(0, 3.0) == []
+    with pytest.raises(ShapeError):
+        strided(10, 3.0, 1.0)
+    # On average over phases the count is count / stride.
+    counts = [len(strided(198, 12.125, p)) for p in np.linspace(0, 1, 400, endpoint=False)]
+    assert set(counts) == {16, 17} and abs(np.mean(counts) - 198 / 12.125) < 0.01
+
+
+def test_stride_plan_skips_unusable_pairs_and_follows_the_split():
+    from rp2build.plan import strided
+
+    stamps, poses = drive(40)
+    c = cfg(spacing="stride", stride_training=4.0, stride_validation=10.0)
+    plan = plan_pairs(stamps, poses, VEHICLE_FROM_CAM, "training", c, unusable_targets={stamps[1]: NO_LIDAR})
+    usable = stamps[2:]  # 39 candidates (targets 1..39), target 1 unusable
+    assert [p.target_us for p in plan.pairs] == [usable[i] for i in strided(38, 4.0)]
+    assert plan.skipped == {NO_LIDAR: 1}
+    assert len(plan_pairs(stamps, poses, VEHICLE_FROM_CAM, "validation", c).pairs) == 4  # ceil(39 / 10)
+    # The fixed counts stay an option.
+    assert len(plan_pairs(stamps, poses, VEHICLE_FROM_CAM, "validation", cfg(pairs_validation=7)).pairs) == 7
+
+
+def test_the_paper_pipeline_lands_within_two_percent_of_the_paper_totals():
+    """798 training and 202 validation segments of 199 frames (198 pairs with s = t - 1), Waymo-like names,
+    planned with pipelines/rp2_waymo.toml's [sampling]: 13,030 and 1,287 samples within 2 %."""
+    from rp2build.config import build_config, load_pipeline
+    from rp2build.plan import segment_phase
+
+    sampling = build_config(SamplingConfig, load_pipeline()["sampling"], where="sampling")
+    assert sampling.spacing == "stride"
+    stamps, poses = drive(199)
+    rng = np.random.default_rng(0)
+    totals = {}
+    for split, n_segments in (("training", 798), ("validation", 202)):
+        total = 0
+        for _ in range(n_segments):
+            name = f"{rng.integers(10**18):019d}_{rng.integers(10**4)}_000_{rng.integers(10**4)}_000"
+            plan = plan_pairs(stamps, poses, VEHICLE_FROM_CAM, split, sampling, phase=segment_phase(name))
+            total += len(plan.pairs)
+        totals[split] = total
+    assert abs(totals["training"] / 13030 - 1) < 0.02, totals
+    assert abs(totals["validation"] / 1287 - 1) < 0.02, totals
+    # A common phase could not: every segment would get the same whole count.
+    assert abs(len(plan_pairs(stamps, poses, VEHICLE_FROM_CAM, "training", sampling).pairs) * 798 / 13030 - 1) > 0.02

@@ -43,18 +43,31 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
-def write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically."""
+def write_bytes(path: str | Path, data: bytes, *, if_changed: bool = False) -> bool:
+    """Write ``data`` to ``path`` atomically; with ``if_changed``, leave a file that already holds exactly
+    ``data`` untouched (its bytes and modification time). Returns True when the file was written."""
+    if if_changed and _holds(Path(path), data):
+        return False
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+    return True
 
 
-def write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` as sorted, indented JSON atomically (deterministic bytes for equal content)."""
-    write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
+def _holds(path: Path, data: bytes) -> bool:
+    try:
+        return path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data
+    except OSError:
+        return False
+
+
+def write_json(path: str | Path, obj: Any, *, if_changed: bool = False) -> bool:
+    """Write ``obj`` as sorted, indented JSON atomically (deterministic bytes for equal content); see
+    :func:`write_bytes` for ``if_changed``."""
+    data = (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
+    return write_bytes(path, data, if_changed=if_changed)
 
 
 def read_json(path: str | Path) -> Any:

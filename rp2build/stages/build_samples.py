@@ -45,8 +45,9 @@ from rp2build.geometry.frames import CAM_FROM_OPTICAL, check_rigid, invert_rigid
 from rp2build.geometry.parallax import road_homography
 from rp2build.geometry.plane import CameraPlane, Plane, plane_in_camera
 from rp2build.geometry.projection import project_sparse
-from rp2build.io.atomic import is_done, mark_done, read_json, read_marker, reset_unit, write_bytes, write_json
+from rp2build.io.atomic import is_done, mark_done, read_json, reset_unit, write_bytes, write_json
 from rp2build.io.npz import npz_bytes
+from rp2build.io.provenance import Provenance, current_marker, invalidate, stage_fields, unit_key
 from rp2build.io.samples import ShardWriter, encode_image, table_rows
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
@@ -821,13 +822,30 @@ class _SegmentBuilder:
         return row, arrays
 
 
+def provenance(config: BuildSamplesConfig, split: str, segment: str) -> Provenance:
+    """What a build-samples unit is made from: every config field but where and which, the extract unit and (for
+    ``plane = "lidar"``) the fit-planes unit, by their provenance keys (None while one is not complete)."""
+    out = Path(config.out)
+    inputs = {"extract": unit_key(out / "extract" / split / segment)}
+    if config.plane == "lidar":
+        inputs["fit_planes"] = unit_key(out / "fit_planes" / split / segment)
+    return Provenance(config=stage_fields(config), inputs=inputs)
+
+
 def _build_segment(config: BuildSamplesConfig, task: SegmentTask) -> dict[str, Any]:
     unit = unit_dir(config.out, task.split, task.segment)
-    if is_done(unit):
-        return read_marker(unit)
+    prov = provenance(config, task.split, task.segment)
+    done = current_marker(unit, prov)
+    if done is not None:
+        return done
+    # Not current (another config, or an upstream unit redone or gone): the old shard goes first, so that a
+    # failure below leaves nothing that a manifest could pick up.
+    invalidate(unit)
+    shard_path(config.out, task.split, task.segment).unlink(missing_ok=True)
+    shutil.rmtree(npz_dir(config.out, task.split, task.segment), ignore_errors=True)
     reset_unit(unit)
     info = _SegmentBuilder(config, task).build()
-    mark_done(unit, info)
+    mark_done(unit, {**info, "provenance": prov.as_dict()})
     return info
 
 
@@ -868,7 +886,7 @@ def run(config: BuildSamplesConfig) -> int:
     if not tasks:
         raise StageError(f"{Path(config.out) / 'extract'}: no extracted segment found")
     out = stage_dir(config.out)
-    write_json(out / "_CONFIG.json", config_as_dict(config))
+    write_json(out / "_CONFIG.json", config_as_dict(config), if_changed=True)
     results = run_segments(STAGE, out, tasks, functools.partial(_build_segment, config), config.execution)
     failed = [r for r in results if not r.ok]
     rows = sum(int(r.info.get("rows", 0)) for r in results if r.ok)

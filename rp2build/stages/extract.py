@@ -38,8 +38,9 @@ from rp2build.config import ExtractConfig, config_as_dict
 from rp2build.errors import ConfigError, StageError
 from rp2build.geometry.camera import Intrinsics, normalize_pixels, project_distorted, undistort_normalized
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
-from rp2build.io.atomic import atomic_path, is_done, mark_done, read_marker, reset_unit, write_json
-from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs
+from rp2build.io.atomic import atomic_path, mark_done, reset_unit, write_json
+from rp2build.io.provenance import Provenance, current_marker, file_fingerprint, invalidate, stage_fields
+from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs, segment_phase
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures
 from rp2build.sources import waymo_schema as ws
@@ -308,6 +309,36 @@ def _input_paths(segment: Any) -> dict[str, str]:
     return dict(sorted(out.items()))
 
 
+def _key_columns(component: str) -> tuple[str, ...]:
+    """The key columns extract joins a component's rows on."""
+    if component in (ws.CAMERA_IMAGE, ws.CAMERA_CALIBRATION):
+        keys = (ws.KEY_SEGMENT, ws.KEY_TIMESTAMP, ws.KEY_CAMERA)
+    elif component in (ws.LIDAR, ws.LIDAR_POSE, ws.LIDAR_SEGMENTATION, ws.LIDAR_CALIBRATION):
+        keys = (ws.KEY_SEGMENT, ws.KEY_TIMESTAMP, ws.KEY_LASER)
+    else:
+        keys = (ws.KEY_SEGMENT, ws.KEY_TIMESTAMP)
+    if component in (ws.CAMERA_CALIBRATION, ws.LIDAR_CALIBRATION):
+        keys = tuple(k for k in keys if k != ws.KEY_TIMESTAMP)
+    return keys
+
+
+def provenance(segment: Any, config: ExtractConfig, split: str) -> Provenance:
+    """What the extract unit of ``segment`` is made from: the config fields that shape it (the pair count of
+    the other splits left out; the MCAP mapping only for MCAP input) and every input file's fingerprint (path,
+    size, modification time, key columns). One file for all components (an MCAP recording) is listed once."""
+    fields = stage_fields(config, leave_out=() if hasattr(segment, "recording") else ("mcap",))
+    sampling = dict(fields["sampling"])
+    sampling.pop("pairs_validation" if split == "training" else "pairs_training", None)
+    fields["sampling"] = sampling
+    files: dict[str, Any] = {}
+    for component, path in _input_paths(segment).items():
+        if hasattr(segment, "recording"):
+            files.setdefault("recording", file_fingerprint(path))
+        else:
+            files[component] = file_fingerprint(path, _key_columns(component))
+    return Provenance(config=fields, inputs={"root": str(getattr(segment, "root", "")), "files": files})
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Writing
 # ----------------------------------------------------------------------------------------------------------
@@ -494,13 +525,21 @@ def _image_rows(segment: Any, pairs: Sequence[Any], cameras: Sequence[int], name
 
 def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> dict[str, Any]:
     unit = unit_dir(config.out, task.split, task.segment)
-    if is_done(unit):
-        return read_marker(unit)
+    try:
+        segment = dataset.open_segment(task.split, task.segment)
+        prov = provenance(segment, config, task.split)
+    except BaseException:
+        invalidate(unit)  # an input that cannot be opened any more: the old output no longer stands
+        raise
+    done = current_marker(unit, prov)
+    if done is not None:
+        segment.close()
+        return done
+    invalidate(unit)  # made from another config or input: redone (and so is everything downstream)
     reset_unit(unit)
     sampling = config.sampling
     cameras = tuple(sorted(set(sampling.cameras)))
     lasers = tuple(sorted(set(config.lasers)))
-    segment = dataset.open_segment(task.split, task.segment)
     spill = _LidarSpill(unit / ".lidar.spill.parquet")
     try:
         calibrations = segment.camera_calibrations()
@@ -534,7 +573,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
             plan = merge_plans(
                 [
                     plan_pairs(stamps, camera_poses[cam], vehicle_from_cam[cam], task.split, sampling, camera=cam,
-                               unusable_targets=unusable)  # fmt: skip
+                               unusable_targets=unusable, phase=segment_phase(task.segment))  # fmt: skip
                     for cam in cameras
                 ]
             )
@@ -634,6 +673,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "lidar_frames": len(kept),
         "lidar_points": int(sum(kept.values())),
         "skipped": dict(sorted(plan.skipped.items())),
+        "provenance": prov.as_dict(),
     }
     tqdm.write(
         f"rp2build extract: {task.split}/{task.segment}: {len(plan.pairs)} pairs, {len(kept)} LiDAR frames, "
@@ -666,6 +706,47 @@ def tasks_of(dataset: Any, config: ExtractConfig) -> list[SegmentTask]:
     return tasks
 
 
+#: Per-segment outputs of every stage, as (folder under OUT, suffix): ``OUT/<folder>/<split>/<segment><suffix>``.
+SEGMENT_OUTPUTS = (("extract", ""), ("fit_planes", ""), ("build_samples", ""), ("samples", ".parquet"), ("npz", ""))
+#: Where the outputs of segments no longer in the input go: ``OUT/_stale/<split>/<segment>/<folder>/...``.
+STALE = "_stale"
+
+
+def set_aside_removed(out: str | Path, splits: Sequence[str], present: set[tuple[str, str]]) -> list[str]:
+    """Move the outputs of segments that were extracted before but are no longer in the input to
+    ``OUT/_stale/<split>/<segment>/`` (with their failure records), one line each on stderr; returns them.
+
+    Only the configured ``splits`` are looked at (a run restricted to some splits leaves the others alone).
+    ``make-splits`` lists what lies in ``OUT/_stale`` in ``dataset.json``; nothing of it is in a manifest.
+    """
+    import shutil
+    import sys
+
+    out = Path(out)
+    moved = []
+    for split in splits:
+        folder = out / STAGE / split
+        found = folder.iterdir() if folder.is_dir() else []
+        names = sorted(d.name for d in found if d.is_dir() and d.name[0] not in "._")
+        for name in names:
+            if (split, name) in present:
+                continue
+            dest = out / STALE / split / name
+            if dest.exists():
+                shutil.rmtree(dest)
+            for sub, suffix in SEGMENT_OUTPUTS:
+                src = out / sub / split / f"{name}{suffix}"
+                if src.exists():
+                    dest.mkdir(parents=True, exist_ok=True)
+                    shutil.move(str(src), str(dest / f"{sub}{suffix}"))
+            for failed in out.glob(f"*/_failed/{split}__{name}.json"):
+                failed.unlink()
+            moved.append(f"{split}/{name}")
+            print(f"rp2build extract: {split}/{name}: no longer in the input; its outputs were moved to {dest}",
+                  file=sys.stderr)  # fmt: skip
+    return moved
+
+
 def run(config: ExtractConfig) -> int:
     """Extract every segment of ``config.input`` into ``OUT/extract``; 1 when some segment failed, else 0.
 
@@ -678,7 +759,9 @@ def run(config: ExtractConfig) -> int:
     if not tasks:
         raise StageError(f"{config.input}: no segment found in splits {', '.join(config.splits)}")
     out = stage_dir(config.out)
-    write_json(out / "_CONFIG.json", config_as_dict(config))
+    write_json(out / "_CONFIG.json", config_as_dict(config), if_changed=True)
+    if not config.segments and config.execution.num_shards == 1:
+        set_aside_removed(config.out, config.splits, {(t.split, t.segment) for t in tasks})
     results = run_segments(STAGE, out, tasks, functools.partial(_extract_segment, dataset, config), config.execution)
     failed = [r for r in results if not r.ok]
     if failed:

@@ -40,7 +40,8 @@ from tqdm.auto import tqdm
 from rp2build.config import FitPlanesConfig, config_as_dict
 from rp2build.errors import InputError, ShapeError, StageError
 from rp2build.geometry.plane import Plane, fit_plane_least_squares, plane_tilt_rad
-from rp2build.io.atomic import MARKER, atomic_path, is_done, mark_done, read_json, read_marker, reset_unit, write_json
+from rp2build.io.atomic import MARKER, atomic_path, is_done, mark_done, read_json, reset_unit, write_json
+from rp2build.io.provenance import Provenance, current_marker, invalidate, stage_fields, unit_key
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.sources.waymo_schema import SPLITS
 
@@ -395,8 +396,14 @@ def _read_vehicle_poses(path: Path, segment: str) -> dict[int, np.ndarray]:
 
 
 def _marker_digest(extract_unit: Path) -> str:
-    """Digest of the extract unit's marker: a changed extract output makes a fit-planes unit stale."""
-    return hashlib.sha256((extract_unit / MARKER).read_bytes()).hexdigest()[:16]
+    """The extract unit's provenance key (a digest of its marker when it has none): a changed extract output
+    makes a fit-planes unit stale."""
+    return unit_key(extract_unit) or hashlib.sha256((extract_unit / MARKER).read_bytes()).hexdigest()[:16]
+
+
+def provenance(config: FitPlanesConfig, extract_unit: Path) -> Provenance:
+    """What a fit-planes unit is made from: every config field but where and which, and the extract unit."""
+    return Provenance(config=stage_fields(config), inputs={"extract": _marker_digest(extract_unit)})
 
 
 def _planes_table(rows: Sequence[dict[str, Any]]) -> pa.Table:
@@ -418,11 +425,11 @@ def _fit_segment(config: FitPlanesConfig, task: SegmentTask) -> dict[str, Any]:
     source = Path(config.out) / EXTRACT / task.split / task.segment
     unit = unit_dir(config.out, task.split, task.segment)
     digest = _marker_digest(source)
-    if is_done(unit):
-        marker = read_marker(unit)
-        if marker.get("extract_marker") == digest:
-            return marker
-        (unit / MARKER).unlink()  # extract was redone since: this unit is stale
+    prov = provenance(config, source)
+    done = current_marker(unit, prov)
+    if done is not None:
+        return done
+    invalidate(unit)  # another config, or extract was redone since: this unit is stale
     reset_unit(unit)
 
     info = read_json(source / "segment.json")
@@ -513,6 +520,7 @@ def _fit_segment(config: FitPlanesConfig, task: SegmentTask) -> dict[str, Any]:
         "attempts": dict(sorted(attempts.items())),
         "failed": dict(sorted(failed.items())),
         "extract_marker": digest,
+        "provenance": prov.as_dict(),
     }
     mark_done(unit, marker)
     return marker
@@ -553,7 +561,7 @@ def run(config: FitPlanesConfig) -> int:
     """
     tasks = tasks_of(config.out, config.segments)
     out = stage_dir(config.out)
-    write_json(out / "_CONFIG.json", config_as_dict(config))
+    write_json(out / "_CONFIG.json", config_as_dict(config), if_changed=True)
     results = run_segments(STAGE, out, tasks, functools.partial(_fit_segment, config), config.execution)
     failed = [r for r in results if not r.ok]
     ok = [r.info for r in results if r.ok]

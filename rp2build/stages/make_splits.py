@@ -12,6 +12,7 @@ sample shards for the rows, every stage's markers, ``_CONFIG.json`` and ``_faile
 from __future__ import annotations
 
 import json
+import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -52,11 +53,56 @@ def _failures(out: Path) -> list[dict[str, Any]]:
     return failed
 
 
+def _stage_configs(markers_of: dict[str, dict[tuple[str, str], dict[str, Any]]]) -> dict[str, Any]:
+    """The config each stage's outputs were made with, from their markers' provenance (not the last command):
+    the one config when every unit agrees, else ``{"mixed": [{"config", "segments"}, ...]}``."""
+    configs: dict[str, Any] = {}
+    for stage, markers in markers_of.items():
+        groups: dict[str, dict[str, Any]] = {}
+        for (split, seg), info in sorted(markers.items()):
+            prov = info.get("provenance") or {}
+            if "config" not in prov:
+                continue
+            key = json.dumps(prov["config"], sort_keys=True)
+            groups.setdefault(key, {"config": prov["config"], "segments": []})["segments"].append(f"{split}/{seg}")
+        if len(groups) == 1:
+            configs[stage] = next(iter(groups.values()))["config"]
+        elif groups:
+            configs[stage] = {"mixed": sorted(groups.values(), key=lambda g: g["segments"][0])}
+    return configs
+
+
+def _stale(out: Path) -> list[dict[str, Any]]:
+    """What lies in ``OUT/_stale`` (outputs of segments no longer in the input, set aside by extract)."""
+    root = out / "_stale"
+    found = []
+    for d in sorted(root.glob("*/*")) if root.is_dir() else []:
+        if d.is_dir():
+            found.append({"split": d.parent.name, "segment": d.name, "outputs": sorted(p.name for p in d.iterdir()),
+                          "reason": "no longer in the input"})  # fmt: skip
+    return found
+
+
 def _count_skips(markers: dict[tuple[str, str], dict[str, Any]], into: Counter, per_segment: dict) -> None:
     for key, info in markers.items():
         for reason, n in (info.get("skipped") or {}).items():
             into[reason] += int(n)
             per_segment.setdefault(key, Counter())[reason] += int(n)
+
+
+def _shard_standing(extract_done: dict, built: dict, split: str, segment: str) -> str | None:
+    """Why a shard must stay out of the manifests (None: it stands): no completed build-samples unit, or one
+    made from an extract output that is no longer the current one."""
+    marker = built.get((split, segment))
+    if marker is None:
+        return "no completed build-samples unit (unfinished or invalidated)"
+    if (split, segment) not in extract_done:
+        return "its segment has no completed extract unit (failed or no longer in the input)"
+    made_from = ((marker.get("provenance") or {}).get("inputs") or {}).get("extract")
+    now = (extract_done[(split, segment)].get("provenance") or {}).get("key")
+    if made_from is not None and now is not None and made_from != now:
+        return "made from an older extract output (rerun build-samples)"
+    return None
 
 
 def run(config: MakeSplitsConfig) -> int:
@@ -65,6 +111,7 @@ def run(config: MakeSplitsConfig) -> int:
 
     out = Path(config.out)
     extract_done = _markers(out, "extract")
+    built = _markers(out, "build_samples")
     if not extract_done and not (out / "extract" / "_failed").is_dir():
         raise StageError(f"{out}: no extracted segment found (run 'rp2build extract' first)")
 
@@ -77,7 +124,8 @@ def run(config: MakeSplitsConfig) -> int:
         scene, reason = classify_scene(features, config.scenes)
         scene_of[(split, seg)] = scene
         segments[seg] = {"split": split, "scene": scene, "scene_rule": reason, "features": features.as_dict()}
-        provenance[seg] = info.get("input", {})
+        files = ((extract_done[(split, seg)].get("provenance") or {}).get("inputs") or {}).get("files")
+        provenance[seg] = files if files is not None else info.get("input", {})
 
     manifests: dict[str, list[str]] = {}
     for split, name in MANIFEST_OF_SPLIT.items():
@@ -86,9 +134,16 @@ def run(config: MakeSplitsConfig) -> int:
             for scene in SCENES:
                 manifests[f"{name}_{scene}"] = []
     sample_counts: dict[str, Counter] = {}
+    left_out: list[dict[str, Any]] = []
     for split, name in MANIFEST_OF_SPLIT.items():
         shard_dir = out / "samples" / split
         for shard in sorted(shard_dir.glob("*.parquet")) if shard_dir.is_dir() else []:
+            reason = _shard_standing(extract_done, built, split, shard.stem)
+            if reason:
+                left_out.append({"shard": shard.relative_to(out).as_posix(), "reason": reason})
+                print(f"rp2build make-splits: {shard.relative_to(out).as_posix()}: left out of the manifests: "
+                      f"{reason}", file=sys.stderr)  # fmt: skip
+                continue
             table = pq.read_table(shard, columns=["sample_id", "segment", "split", "scene"])
             rel = shard.relative_to(out).as_posix()
             for row, (sid, seg, sp, scene) in enumerate(
@@ -109,7 +164,8 @@ def run(config: MakeSplitsConfig) -> int:
                 segments[seg]["samples"] = segments[seg].get("samples", 0) + 1
 
     for name, lines in manifests.items():
-        write_bytes(out / "splits" / f"{name}.jsonl", "".join(line + "\n" for line in lines).encode())
+        write_bytes(out / "splits" / f"{name}.jsonl", "".join(line + "\n" for line in lines).encode(),
+                    if_changed=True)  # fmt: skip
 
     skipped: Counter = Counter()
     per_segment: dict[tuple[str, str], Counter] = {}
@@ -120,12 +176,16 @@ def run(config: MakeSplitsConfig) -> int:
             segments[seg]["skipped"] = dict(sorted(c.items()))
     failed = _failures(out)
 
-    configs = {}
-    for stage in (*STAGES, "make_splits"):
-        path = out / stage / "_CONFIG.json"
-        if path.is_file():
-            configs[stage] = read_json(path)
+    # What the shards are: each stage's config from the markers of the units they were made from.
+    configs = _stage_configs({"extract": extract_done, "fit_planes": _markers(out, "fit_planes"),
+                              "build_samples": built})  # fmt: skip
     configs["make_splits"] = config_as_dict(config)
+    roots = {str(((m.get("provenance") or {}).get("inputs") or {}).get("root")) for m in extract_done.values()}
+    if len(roots) == 1 and "None" not in roots:
+        input_root: Any = roots.pop()
+    else:
+        cfg_path = out / "extract" / "_CONFIG.json"
+        input_root = read_json(cfg_path).get("input") if cfg_path.is_file() else None
     segment_counts: dict[str, Counter] = {}
     for (split, _seg), scene in scene_of.items():
         segment_counts.setdefault(MANIFEST_OF_SPLIT[split], Counter())[scene] += 1
@@ -134,7 +194,7 @@ def run(config: MakeSplitsConfig) -> int:
         "package_version": __version__,
         "schema_version": SCHEMA_VERSION,
         "config": configs,
-        "input": {"root": configs.get("extract", {}).get("input"), "segments": provenance},
+        "input": {"root": input_root, "segments": provenance},
         "counts": {
             "samples": {k: dict(sorted(v.items())) for k, v in sorted(sample_counts.items())},
             "samples_total": sum(sum(v.values()) for v in sample_counts.values()),
@@ -145,7 +205,9 @@ def run(config: MakeSplitsConfig) -> int:
         "segments": dict(sorted(segments.items())),
         "failed": failed,
         "manifests": {name: len(lines) for name, lines in sorted(manifests.items())},
+        "left_out": left_out,
+        "stale": _stale(out),
     }
-    write_json(out / "dataset.json", dataset)
-    write_json(out / "make_splits" / "_CONFIG.json", config_as_dict(config))
+    write_json(out / "dataset.json", dataset, if_changed=True)
+    write_json(out / "make_splits" / "_CONFIG.json", config_as_dict(config), if_changed=True)
     return 1 if failed else 0
