@@ -227,6 +227,10 @@ class BuildSamplesConfig:
     crop: tuple[int, int, int, int] = _f((0, 256, 1920, 1024), "crop of the undistorted image: x0, y0, width, height")
     resize: tuple[int, int] = _f((960, 512), "size of the stored images after the crop: width, height")
     interpolation: Literal["lanczos", "linear", "area"] = _f("lanczos", "resampling filter of the resize")
+    antialias: Literal["sinc", "none"] = _f(
+        "sinc", "prefilter of the raw image before the one remap when it is reduced (sinc: a Lanczos-3 windowed sinc "
+        "at 0.9 x the output's Nyquist limit, no aliasing; none: the remap alone, which aliases); area takes none"
+    )
     image_format: Literal["png", "jpeg"] = _f("png", "encoding of the stored images (png is lossless)")
     plane: Literal["lidar", "prior"] = _f("lidar", "lidar: fitted road plane; prior: camera mounting only, no LiDAR")
     npz: bool = _f(False, "also write one .npz per sample with dense float32 maps (NaN where no ground truth)")

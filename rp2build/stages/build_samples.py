@@ -3,8 +3,9 @@
 For each extracted segment (one unit of work, marker ``OUT/build_samples/<split>/<segment>/_DONE.json``) and
 each planned pair ``(camera, target t, source s)`` of its ``segment.json``, in order of ``(t, camera)``:
 
-1. decode both JPEGs; undistort, crop and resize in one ``cv2.remap`` with the configured filter (maps built once
-   per camera; the area filter alone needs a ``cv2.resize`` after the remap); the stored ``K`` is
+1. decode both JPEGs; low-pass the raw image for the reduction (``antialias``, :mod:`rp2build.imaging`); undistort,
+   crop and resize in one ``cv2.remap`` with the configured filter (maps built once per camera; the area filter
+   alone needs a ``cv2.resize`` after the remap); the stored ``K`` is
    ``raw.undistorted().cropped(...).resized(...)``. A frame that is the source of one pair and the target of the
    next (``s = t - 1``) is decoded, resampled and encoded once for both;
 2. ``target_from_source`` from the camera-time poses, as a relative transform (the world offset of a real
@@ -45,6 +46,7 @@ from rp2build.geometry.frames import CAM_FROM_OPTICAL, check_rigid, invert_rigid
 from rp2build.geometry.parallax import road_homography
 from rp2build.geometry.plane import CameraPlane, Plane, plane_in_camera
 from rp2build.geometry.projection import project_sparse
+from rp2build.imaging import prepare_raw_image
 from rp2build.io.atomic import is_done, mark_done, read_json, reset_unit, write_bytes, write_json
 from rp2build.io.npz import npz_bytes
 from rp2build.io.provenance import Provenance, current_marker, invalidate, stage_fields, unit_key
@@ -227,6 +229,8 @@ class _CameraSetup:
     map_x: np.ndarray  # (H, W) float32 raw pixels of the remap's output (the stored image, or the crop)
     map_y: np.ndarray
     remap_interpolation: int  # cv2 flag of the remap
+    scale_x: float  # stored pixels per raw pixel along u (resize / crop), for the anti-aliasing prefilter
+    scale_y: float
     resize: bool  # a cv2.resize (area filter) follows the remap
     valid: np.ndarray  # (H, W) uint8 255 where the stored image has data from the raw image (eroded)
     optical_from_vehicle_cam: np.ndarray  # (4, 4) inv(vehicle_from_cam @ CAM_FROM_OPTICAL)
@@ -263,14 +267,14 @@ def _camera_setup(camera: int, cal: dict[str, Any], config: BuildSamplesConfig) 
     vehicle_from_optical = vehicle_from_cam @ CAM_FROM_OPTICAL
     return _CameraSetup(
         camera=camera, raw=raw, stored=stored, map_x=map_x, map_y=map_y, remap_interpolation=flag, resize=two_pass,
-        valid=valid,
+        scale_x=config.resize[0] / cw, scale_y=config.resize[1] / ch, valid=valid,
         optical_from_vehicle_cam=invert_rigid(vehicle_from_optical), vehicle_from_optical=vehicle_from_optical,
     )  # fmt: skip
 
 
 def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, where: str) -> np.ndarray:
-    """Decode, then undistort + crop + resize in one remap (area filter: remap, then resize): the stored
-    (H, W, 3) uint8 BGR image."""
+    """Decode, prefilter for the reduction (:func:`rp2build.imaging.prepare_raw_image`), then undistort + crop +
+    resize in one remap (area filter: remap, then resize): the stored (H, W, 3) uint8 BGR image."""
     img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{where}: cannot decode the JPEG ({len(jpeg)} bytes)")
@@ -278,6 +282,7 @@ def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, w
         raise InputError(
             f"{where}: image is {img.shape[1]}x{img.shape[0]}, calibration says {cam.raw.width_px}x{cam.raw.height_px}"
         )
+    img = prepare_raw_image(img, cam.scale_x, cam.scale_y, config)
     out = cv2.remap(img, cam.map_x, cam.map_y, cam.remap_interpolation, borderMode=cv2.BORDER_CONSTANT,
                     borderValue=0)  # fmt: skip
     if cam.resize:
