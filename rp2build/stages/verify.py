@@ -44,6 +44,7 @@ from rp2build.io.atomic import read_json
 from rp2build.io.samples import IMAGE_COLUMNS, decode_image, iter_row_groups, open_shard, table_rows
 from rp2build.scenes import SCENES
 from rp2build.sources.records import CAMERA_NAMES, SEMANTIC_CLASSES
+from rp2build.stages import verify_data
 from schemas import SAMPLE_SCHEMA, validate_table
 
 #: Manifest name of each Waymo split folder (as make-splits writes them).
@@ -63,6 +64,7 @@ class Report:
     counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     sums: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     failed_checks: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    unchecked: list[tuple[str, str, str]] = field(default_factory=list)  # (where, check, reason): not checkable
 
     def fail(self, where: str, check: str, message: str) -> None:
         self.failures.append((where, check, message))
@@ -91,6 +93,10 @@ class Report:
             lines.append(f"  road error: unwarped {mu:.4f}, warped {mw:.4f} (mean over samples), gain {gain:.2f}")
         for check, (value, where) in sorted(self.worst.items()):
             lines.append(f"  worst {check}: {value:.3g} ({where})")
+        if self.unchecked:
+            lines.append(f"  not checkable: {len(self.unchecked)}")
+            for where, check, reason in self.unchecked[: self.max_failures]:
+                lines.append(f"    {where}: {check}: {reason}")
         if self.failures:
             lines.append(
                 f"  FAILED: {len(self.failures)} failure(s) in "
@@ -416,6 +422,8 @@ def verify(config: VerifyConfig) -> Report:
     index = _Index()
     for shard in sorted(samples.glob("*/*.parquet")):
         check_shard(shard, out, config, report, index)
+        if config.check_data:
+            verify_data.check_data(shard, out, config, report)
     rows = report.counts["rows"]
     if rows:
         mu, mw = report.sums["unwarped"] / rows, report.sums["warped"] / rows

@@ -1,0 +1,321 @@
+"""``verify``'s data checks: the stored geometry against the images themselves (fast, no training).
+
+The identities of ``GEOMETRY.md`` (``verify.check_geometry``) hold for any consistent set of numbers, right or
+wrong: T scaled by 0.5 with H rebuilt passes them. These checks ask the pixels. Per segment (shard), on every
+split:
+
+- ``data_photometric``: rebuild the road map and re-warp the stored source with the stored geometry and with
+  small perturbations of it (T x0.9 / x1.1, the principal point +-2 px in u and v, the focal length x0.98 /
+  x1.02, the camera rotated +-0.3 deg in yaw and in pitch); the road error (mean |grey difference| between the
+  target and the re-warped source at road ground-truth pixels, over the segment's samples) must be lowest at the
+  stored values. The unperturbed baseline goes through the same re-warp (:data:`WARP`), so only the geometry
+  differs between the compared errors;
+- ``data_offroad``: for static ground-truth points with clear parallax, the stored warped source sampled at
+  ``p_t + u_res(stored gamma)`` matches the target better than at ``p_t`` (gamma = 0);
+- ``data_road_plane``: labelled road points stand on the plane: ``|height|`` p95 under ``road_height_p95_m``;
+- ``data_warp``: every sample's re-warp reduces its road error.
+
+A segment (or sample) with too little texture or motion for a check is "not checkable" with its reason
+(``Report.unchecked``), never passed silently.
+
+Convention: the road map of a pair is one pluggable function, :data:`WARP` (``warp(image_source, geometry)``
+-> the warped source, ``I_s^w(p) = I_s(q(p))``); the default is the global-shutter homography warp, the map the
+stored ``image_source_warped`` is made with. Replace it (``verify_data.WARP = f``) with the exact rolling-shutter
+road map when the samples are made with it; every check here goes through it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from rp2build.errors import Rp2Error
+from rp2build.geometry.parallax import residual_flow, road_homography
+from rp2build.io.samples import decode_image, iter_sample_rows
+from rp2build.sources.records import ROAD_CLASSES
+
+#: Ground-truth points this close to the plane are road in the road error (as build-samples' QA).
+ROAD_HEIGHT_TOL_M = 0.05
+#: Off-road points: at least this high above the plane.
+OFFROAD_MIN_HEIGHT_M = 0.3
+#: Classes that may move (cars ... pedestrians, bicycles, motorcycles): left out of the off-road check.
+DYNAMIC_CLASSES = (1, 2, 3, 4, 5, 6, 7, 12, 13)
+#: Pixels this close to the image border are left out (resampling filters reach a few pixels).
+BORDER_PX = 4
+#: Below this mean |grey difference| between target and unwarped source a sample shows too little (0..1 grey).
+MIN_SIGNAL = 0.004
+#: A perturbation that changes the road error by less than this (relative) shows nothing: not checkable.
+MIN_SENSITIVITY = 1e-3
+#: Fewest points a check needs in a segment.
+MIN_POINTS = 30
+
+
+@dataclass(frozen=True)
+class PairGeometry:
+    """The geometry of one stored pair, as the road map needs it.
+
+    Attributes:
+        K: (3, 3) float64 stored camera matrix (target and source), pixels.
+        R: (3, 3) float64, T: (3,) float64 metres: ``target_from_source`` (``X_t = R X_s + T``), optical frames.
+        n_s: (3,) float64 unit road normal in the source optical frame (camera towards the road); d_s: metres.
+        width, height: stored image size.
+        row: the sample row it comes from (a road map may need more of it, e.g. rolling-shutter timing).
+    """
+
+    K: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    n_s: np.ndarray
+    d_s: float
+    width: int
+    height: int
+    row: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False, compare=False)
+
+    @classmethod
+    def of_row(cls, row: dict[str, Any]) -> PairGeometry:
+        M = np.asarray(row["target_from_source"], np.float64).reshape(4, 4)
+        return cls(
+            K=np.asarray(row["intrinsics"], np.float64).reshape(3, 3), R=M[:3, :3].copy(), T=M[:3, 3].copy(),
+            n_s=np.asarray(row["plane_normal_source"], np.float64), d_s=float(row["camera_height_source_m"]),
+            width=int(row["width"]), height=int(row["height"]), row=row,
+        )  # fmt: skip
+
+
+def homography_warp(image_source: np.ndarray, g: PairGeometry) -> np.ndarray:
+    """The global-shutter road map: ``cv2.warpPerspective`` by ``H = K (R + T n_sᵀ / d_s) K⁻¹`` (bilinear,
+    zeros outside): ``I_s^w(p) = I_s(H⁻¹ p)``. (H, W[, C]) in, same shape and dtype out."""
+    H = road_homography(g.K, g.K, g.R, g.T, g.n_s, g.d_s)
+    return cv2.warpPerspective(image_source, H, (g.width, g.height), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
+
+
+#: The road map every data check re-warps with (pluggable, see the module docstring).
+WARP: Callable[[np.ndarray, PairGeometry], np.ndarray] = homography_warp
+
+
+def _rotation(axis: int, angle_rad: float) -> np.ndarray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    Q = np.eye(3)
+    Q[i, i], Q[i, j], Q[j, i], Q[j, j] = c, -s, s, c
+    return Q
+
+
+def _rotated(g: PairGeometry, Q: np.ndarray) -> PairGeometry:
+    """Both cameras rotated by ``Q`` on the car (a mounting error): ``R -> Q R Qᵀ``, ``T -> Q T``, ``n -> Q n``."""
+    return dataclasses.replace(g, R=Q @ g.R @ Q.T, T=Q @ g.T, n_s=Q @ g.n_s)
+
+
+def _with_K(g: PairGeometry, dfx: float = 1.0, dcx: float = 0.0, dcy: float = 0.0) -> PairGeometry:
+    K = g.K.copy()
+    K[0, 0] *= dfx
+    K[1, 1] *= dfx
+    K[0, 2] += dcx
+    K[1, 2] += dcy
+    return dataclasses.replace(g, K=K)
+
+
+_DEG = math.pi / 180.0
+#: The perturbations of the photometric check: name -> geometry.
+PERTURBATIONS: dict[str, Callable[[PairGeometry], PairGeometry]] = {
+    "T x0.9": lambda g: dataclasses.replace(g, T=0.9 * g.T),
+    "T x1.1": lambda g: dataclasses.replace(g, T=1.1 * g.T),
+    "cx -2 px": lambda g: _with_K(g, dcx=-2.0),
+    "cx +2 px": lambda g: _with_K(g, dcx=2.0),
+    "cy -2 px": lambda g: _with_K(g, dcy=-2.0),
+    "cy +2 px": lambda g: _with_K(g, dcy=2.0),
+    "focal x0.98": lambda g: _with_K(g, dfx=0.98),
+    "focal x1.02": lambda g: _with_K(g, dfx=1.02),
+    "yaw -0.3 deg": lambda g: _rotated(g, _rotation(1, -0.3 * _DEG)),  # about the optical y axis (down)
+    "yaw +0.3 deg": lambda g: _rotated(g, _rotation(1, 0.3 * _DEG)),
+    "pitch -0.3 deg": lambda g: _rotated(g, _rotation(0, -0.3 * _DEG)),  # about the optical x axis (right)
+    "pitch +0.3 deg": lambda g: _rotated(g, _rotation(0, 0.3 * _DEG)),
+}
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    return img.astype(np.float32) / 255.0
+
+
+def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a (H, W) float32 image at (N,) pixel positions (pixel centres at integers)."""
+    mx = u.astype(np.float32).reshape(1, -1)
+    my = v.astype(np.float32).reshape(1, -1)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(-1)
+
+
+@dataclass
+class _Segment:
+    """What the checks of one segment gather over its samples."""
+
+    photometric: dict[str, float] = dataclasses.field(default_factory=dict)  # name -> summed road error
+    photometric_samples: int = 0
+    offroad_flow: list[np.ndarray] = dataclasses.field(default_factory=list)
+    offroad_zero: list[np.ndarray] = dataclasses.field(default_factory=list)
+    offroad_signal: list[float] = dataclasses.field(default_factory=list)
+    road_heights: list[np.ndarray] = dataclasses.field(default_factory=list)
+    samples: int = 0
+    quiet: int = 0  # samples with too little signal
+
+
+def _road_pixels(row: dict[str, Any], W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    u, v = np.asarray(row["gt_u_px"], np.float64), np.asarray(row["gt_v_px"], np.float64)
+    h, label = np.asarray(row["gt_height_m"], np.float64), np.asarray(row["gt_label"])
+    road = (np.abs(h) < ROAD_HEIGHT_TOL_M) | np.isin(label, ROAD_CLASSES)
+    col, rr = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    inside = (col >= BORDER_PX) & (col < W - BORDER_PX) & (rr >= BORDER_PX) & (rr < H - BORDER_PX)
+    keep = road & inside
+    return rr[keep], col[keep]
+
+
+def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any) -> None:
+    sid = str(row["sample_id"])
+    g = PairGeometry.of_row(row)
+    W, H = g.width, g.height
+    img_t, img_s = decode_image(row["image_target"]), decode_image(row["image_source"])
+    grey_t, grey_s = _grey(img_t), _grey(img_s)
+    seg.samples += 1
+
+    # Labelled road points on the plane.
+    label = np.asarray(row["gt_label"])
+    labelled_road = np.isin(label, ROAD_CLASSES)
+    if np.any(labelled_road):
+        seg.road_heights.append(np.asarray(row["gt_height_m"], np.float64)[labelled_road])
+
+    rr, cc = _road_pixels(row, W, H)
+    if rr.size == 0:
+        return
+    ones = np.full((H, W), 255, np.uint8)
+    geometries = {"stored": g, **{name: f(g) for name, f in PERTURBATIONS.items()}}
+    warped, valid = {}, np.ones(rr.size, bool)
+    for name, geo in geometries.items():
+        warped[name] = _grey(WARP(img_s, geo))
+        valid &= WARP(ones, geo)[rr, cc] == 255
+    r, c = rr[valid], cc[valid]
+    if r.size == 0:
+        return
+    unwarped = float(np.mean(np.abs(grey_t[r, c] - grey_s[r, c])))
+    errors = {name: float(np.mean(np.abs(grey_t[r, c] - w[r, c]))) for name, w in warped.items()}
+
+    # Every sample's warp reduces its road error.
+    if unwarped < MIN_SIGNAL:
+        seg.quiet += 1
+        report.unchecked.append((sid, "data_warp", f"target and source differ by only {unwarped:.4f} on the road "
+                                                   "(too little motion or texture)"))  # fmt: skip
+    else:
+        report.measure("data: road error warped / unwarped", errors["stored"] / unwarped, sid)
+        if not errors["stored"] < unwarped:
+            report.fail(sid, "data_warp", f"re-warping the source with the stored geometry does not reduce the road "
+                                          f"error: {errors['stored']:.4f} warped vs {unwarped:.4f} unwarped")
+        for name, e in errors.items():
+            seg.photometric[name] = seg.photometric.get(name, 0.0) + e
+        seg.photometric_samples += 1
+
+    # Off-road consistency: static points with clear parallax, in the stored warped source.
+    u, v = np.asarray(row["gt_u_px"], np.float64), np.asarray(row["gt_v_px"], np.float64)
+    h, gamma = np.asarray(row["gt_height_m"], np.float64), np.asarray(row["gt_gamma"], np.float64)
+    pick = (h > OFFROAD_MIN_HEIGHT_M) & ~np.isin(label, DYNAMIC_CLASSES)
+    if np.any(pick):
+        pts = np.column_stack([u[pick], v[pick]])
+        flow = residual_flow(pts, gamma[pick], g.K, g.T, g.d_s)
+        w = pts + flow
+        ok = (np.linalg.norm(flow, axis=1) >= config.min_parallax_px) & np.all(np.isfinite(w), axis=1)
+        ok &= (w[:, 0] >= BORDER_PX) & (w[:, 0] <= W - 1 - BORDER_PX) & (w[:, 1] >= BORDER_PX)
+        ok &= (w[:, 1] <= H - 1 - BORDER_PX) & (pts[:, 0] >= BORDER_PX) & (pts[:, 0] <= W - 1 - BORDER_PX)
+        ok &= (pts[:, 1] >= BORDER_PX) & (pts[:, 1] <= H - 1 - BORDER_PX)
+        if np.any(ok):
+            stored_w = _grey(decode_image(row["image_source_warped"]))
+            sw = cv2.blur(stored_w, (3, 3))
+            st = cv2.blur(grey_t, (3, 3))
+            at_t = _sample(st, pts[ok, 0], pts[ok, 1])
+            seg.offroad_flow.append(np.abs(at_t - _sample(sw, w[ok, 0], w[ok, 1])))
+            seg.offroad_zero.append(np.abs(at_t - _sample(sw, pts[ok, 0], pts[ok, 1])))
+
+
+def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
+    # Photometric optimum.
+    if seg.photometric_samples == 0:
+        report.unchecked.append((where, "data_photometric", "no sample with road ground truth and enough motion "
+                                                            "or texture"))  # fmt: skip
+    else:
+        base = seg.photometric["stored"]
+        others = {k: v for k, v in seg.photometric.items() if k != "stored"}
+        sensitivity = max(abs(v - base) for v in others.values()) / max(base, 1e-12)
+        best = min(others, key=lambda k: others[k])
+        report.measure("data: photometric, stored error / best perturbed", base / max(others[best], 1e-12), where)
+        if sensitivity < MIN_SENSITIVITY:
+            report.unchecked.append((where, "data_photometric", f"perturbing the geometry changes the road error by "
+                                                                f"< {sensitivity:.2g} (too little road texture)"))
+        elif not base < others[best]:
+            report.fail(where, "data_photometric", f"road error {base / seg.photometric_samples:.5f} at the stored "
+                                                   f"geometry, {others[best] / seg.photometric_samples:.5f} with "
+                                                   f"{best}: the stored values are not the photometric optimum")
+
+    # Off-road consistency.
+    n = int(sum(a.size for a in seg.offroad_flow))
+    if n < MIN_POINTS:
+        report.unchecked.append((where, "data_offroad", f"{n} static off-road ground-truth points with >= "
+                                                        f"{config.min_parallax_px:g} px parallax (need {MIN_POINTS})"))
+    else:
+        at_flow = float(np.median(np.concatenate(seg.offroad_flow)))
+        at_zero = float(np.median(np.concatenate(seg.offroad_zero)))
+        if at_zero < MIN_SIGNAL:
+            report.unchecked.append((where, "data_offroad", f"off-road points look the same at p_t and p_t + u_res "
+                                                            f"(median |diff| {at_zero:.4f}: too little texture)"))
+        else:
+            report.measure("data: off-road error at p_t + u_res / at p_t", at_flow / at_zero, where)
+            if not at_flow < config.offroad_max_ratio * at_zero:
+                report.fail(where, "data_offroad", f"{n} static off-road points: median |I_t - I_s^w| "
+                                                   f"{at_flow:.4f} at p_t + u_res(gamma) vs {at_zero:.4f} at p_t "
+                                                   f"(must be below {config.offroad_max_ratio:g} x): the stored "
+                                                   "gamma does not explain the images")
+
+    # Labelled road points on the plane.
+    if not seg.road_heights:
+        report.unchecked.append((where, "data_road_plane", "no labelled road point (no lidar_segmentation labels)"))
+    else:
+        p95 = float(np.percentile(np.abs(np.concatenate(seg.road_heights)), 95))
+        report.measure("data: labelled road |height| p95 (m)", p95, where)
+        if not p95 <= config.road_height_p95_m:
+            report.fail(where, "data_road_plane", f"labelled road points stand {p95:.3f} m off the plane (p95; "
+                                                  f"tolerance {config.road_height_p95_m:g} m)")
+
+
+def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
+    """Every data check of one shard (one segment); failures and not-checkable notes go to ``report``.
+
+    At most ``config.data_samples`` samples per segment are used (evenly spaced; 0: all).
+    """
+    rel = shard.relative_to(out).as_posix()
+    where = f"{shard.parent.name}/{shard.stem}"
+    try:
+        rows = list(iter_sample_rows(shard, columns=[
+            "sample_id", "intrinsics", "target_from_source", "plane_normal_source", "camera_height_source_m",
+            "width", "height", "image_target", "image_source", "image_source_warped", "gt_u_px", "gt_v_px",
+            "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera"]))  # fmt: skip
+    except (OSError, ValueError, KeyError, pa.ArrowException) as exc:  # the schema check names the defect
+        report.unchecked.append((rel, "data", f"shard not readable for the data checks: {exc}"))
+        return
+    if not rows:
+        report.unchecked.append((where, "data", "no sample"))
+        return
+    keep = range(len(rows))
+    if config.data_samples and len(rows) > config.data_samples:
+        keep = sorted({int(i) for i in np.linspace(0, len(rows) - 1, config.data_samples).round()})
+    seg = _Segment()
+    for i in keep:
+        try:
+            _check_sample(rows[i], seg, report, config)
+        except (Rp2Error, ValueError, KeyError, TypeError, cv2.error) as exc:  # named by the other checks too
+            report.unchecked.append((str(rows[i].get("sample_id")), "data", f"cannot check: {exc}"))
+    _conclude(where, seg, report, config)
