@@ -126,3 +126,22 @@ def test_data_checks_can_be_turned_off(clean, tmp_path):
     report = verify.verify(VerifyConfig(out=str(out), check_data=False))
     assert not any(c.startswith("data") for _, c, _ in report.failures) and not report.unchecked
     shutil.rmtree(out)
+
+
+@pytest.mark.xfail(strict=True, reason="a constant 20 ms pose-time offset leaves T and H unchanged (the car moves "
+                   "alike in both frames); it moves the LiDAR ground truth ~0.2 m along the motion, which these "
+                   "image-pair checks cannot see at 240 x 128 (measured: photometric ratio 0.9885 vs 0.989 clean)")
+def test_a_pose_time_offset_fails(synth_root, tmp_path_factory, tmp_path):
+    """The camera-time poses of every image taken 20 ms late (extract's poses.parquet rewritten, build-samples
+    redone): at 10 m/s the ground truth moves 0.2 m (GT depth at the same pixel off by a median 0.12-0.16 m)."""
+    from rp2build.stages import build_samples
+    from tests.stages.samples_helpers import build_config, staged
+
+    out = copy_out(staged(synth_root, tmp_path_factory), tmp_path / "out")
+    for unit in sorted((out / "extract").glob("*/*")):
+        if unit.is_dir():
+            corrupt.offset_pose_times(unit, 0.020)
+    assert build_samples.run(build_config(out)) == 0
+    _, failed = _data_failures(out)
+    for segment in _segments(out):
+        assert any(where == segment for where, _ in failed), sorted(failed)
