@@ -280,6 +280,9 @@ class VerifyConfig:
     check_images: bool = _f(True, "decode the images: sizes, and the warped image against the stored H")
     check_data: bool = _f(True, "check the stored geometry against the images (photometric optimum, off-road, plane)")
     data_samples: int = _f(8, "data checks: at most this many samples per segment, evenly spaced (0: all)")
+    photometric_tol: float = _f(
+        0.005, "data checks: a perturbed geometry may not lower the segment's road error by more than this fraction"
+    )
     min_parallax_px: float = _f(1.5, "data checks: off-road points need at least this residual flow (pixels)")
     offroad_max_ratio: float = _f(0.9, "data checks: off-road |I_t - I_s^w| at p_t + u_res over that at p_t, at most")
     road_height_p95_m: float = _f(0.05, "data checks: labelled road points' |height| p95 at most this (metres)")

@@ -177,8 +177,9 @@ def run(config: MakeSplitsConfig) -> int:
     failed = _failures(out)
 
     # What the shards are: each stage's config from the markers of the units they were made from.
-    configs = _stage_configs({"extract": extract_done, "fit_planes": _markers(out, "fit_planes"),
-                              "build_samples": built})  # fmt: skip
+    standing = {k: m for k, m in built.items() if _shard_standing(extract_done, built, *k) is None}
+    planes = {k: m for k, m in _markers(out, "fit_planes").items() if k in extract_done}
+    configs = _stage_configs({"extract": extract_done, "fit_planes": planes, "build_samples": standing})
     configs["make_splits"] = config_as_dict(config)
     roots = {str(((m.get("provenance") or {}).get("inputs") or {}).get("root")) for m in extract_done.values()}
     if len(roots) == 1 and "None" not in roots:

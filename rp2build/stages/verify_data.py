@@ -8,11 +8,14 @@ split:
   small perturbations of it (T x0.9 / x1.1, the principal point +-2 px in u and v, the focal length x0.98 /
   x1.02, the camera rotated +-0.3 deg in yaw and in pitch); the road error (mean |grey difference| between the
   target and the re-warped source at road ground-truth pixels, over the segment's samples) must be lowest at the
-  stored values. The unperturbed baseline goes through the same re-warp (:data:`WARP`), so only the geometry
-  differs between the compared errors;
+  stored values (to ``photometric_tol``: measured 1.1 % below the best perturbation on the clean synthetic
+  build, 2.6 % to 12.6 % above it for the corruptions of ``tests/stages/test_verify_data.py``). The
+  unperturbed baseline goes through the same re-warp (:data:`WARP`), so only the geometry differs between the
+  compared errors;
 - ``data_offroad``: for static ground-truth points with clear parallax, the stored warped source sampled at
   ``p_t + u_res(stored gamma)`` matches the target better than at ``p_t`` (gamma = 0);
-- ``data_road_plane``: labelled road points stand on the plane: ``|height|`` p95 under ``road_height_p95_m``;
+- ``data_road_plane``: labelled road points stand on the plane: ``|height|`` p95 under ``road_height_p95_m``
+  (samples on the ``prior`` plane, the camera mounting rather than a fit, are not checkable here);
 - ``data_warp``: every sample's re-warp reduces its road error.
 
 A segment (or sample) with too little texture or motion for a check is "not checkable" with its reason
@@ -165,6 +168,7 @@ class _Segment:
     offroad_signal: list[float] = dataclasses.field(default_factory=list)
     road_heights: list[np.ndarray] = dataclasses.field(default_factory=list)
     samples: int = 0
+    prior_planes: int = 0  # samples with labelled road points whose plane is the prior (not fitted)
     quiet: int = 0  # samples with too little signal
 
 
@@ -190,7 +194,10 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any) 
     label = np.asarray(row["gt_label"])
     labelled_road = np.isin(label, ROAD_CLASSES)
     if np.any(labelled_road):
-        seg.road_heights.append(np.asarray(row["gt_height_m"], np.float64)[labelled_road])
+        if row.get("plane_source") == "prior":
+            seg.prior_planes += 1
+        else:
+            seg.road_heights.append(np.asarray(row["gt_height_m"], np.float64)[labelled_road])
 
     rr, cc = _road_pixels(row, W, H)
     if rr.size == 0:
@@ -256,7 +263,7 @@ def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
         if sensitivity < MIN_SENSITIVITY:
             report.unchecked.append((where, "data_photometric", f"perturbing the geometry changes the road error by "
                                                                 f"< {sensitivity:.2g} (too little road texture)"))
-        elif not base < others[best]:
+        elif not base <= others[best] * (1.0 + config.photometric_tol):
             report.fail(where, "data_photometric", f"road error {base / seg.photometric_samples:.5f} at the stored "
                                                    f"geometry, {others[best] / seg.photometric_samples:.5f} with "
                                                    f"{best}: the stored values are not the photometric optimum")
@@ -282,7 +289,10 @@ def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
 
     # Labelled road points on the plane.
     if not seg.road_heights:
-        report.unchecked.append((where, "data_road_plane", "no labelled road point (no lidar_segmentation labels)"))
+        reason = "no labelled road point (no lidar_segmentation labels)"
+        if seg.prior_planes:
+            reason = f"{seg.prior_planes} sample(s) with labelled road points use the prior plane (not fitted)"
+        report.unchecked.append((where, "data_road_plane", reason))
     else:
         p95 = float(np.percentile(np.abs(np.concatenate(seg.road_heights)), 95))
         report.measure("data: labelled road |height| p95 (m)", p95, where)
@@ -302,7 +312,7 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
         rows = list(iter_sample_rows(shard, columns=[
             "sample_id", "intrinsics", "target_from_source", "plane_normal_source", "camera_height_source_m",
             "width", "height", "image_target", "image_source", "image_source_warped", "gt_u_px", "gt_v_px",
-            "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera"]))  # fmt: skip
+            "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera", "plane_source"]))  # fmt: skip
     except (OSError, ValueError, KeyError, pa.ArrowException) as exc:  # the schema check names the defect
         report.unchecked.append((rel, "data", f"shard not readable for the data checks: {exc}"))
         return
