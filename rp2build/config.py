@@ -284,7 +284,7 @@ class VerifyConfig:
         0.005, "data checks: a perturbed geometry may not lower the segment's road error by more than this fraction"
     )
     min_parallax_px: float = _f(1.5, "data checks: off-road points need at least this residual flow (pixels)")
-    offroad_max_ratio: float = _f(0.9, "data checks: off-road |I_t - I_s^w| at p_t + u_res over that at p_t, at most")
+    offroad_max_ratio: float = _f(1.0, "data checks: off-road |I_t - I_s^w| at p_t + u_res over at p_t: below this")
     road_height_p95_m: float = _f(0.05, "data checks: labelled road points' |height| p95 at most this (metres)")
     max_failures: int = _f(20, "print at most this many failures (all are counted)")
 

@@ -80,7 +80,8 @@ def test_an_unchanged_rerun_touches_nothing(first, tmp_path, capsys):
 
 def test_a_changed_resize_rebuilds_the_shards_and_dataset_json_says_what_they_are(first, tmp_path, capsys):
     inp, out = _moved_input(first, tmp_path)
-    extract_before = {k: v for k, v in _state(out).items() if k.startswith(("extract/", "fit_planes/")) and "_CONFIG" not in k}
+    extract_before = {k: v for k, v in _state(out).items()
+                      if k.startswith(("extract/", "fit_planes/")) and "_CONFIG" not in k}  # fmt: skip
     assert _run(inp, out, _toml(tmp_path / "b.toml", resize=(120, 64), image_format="jpeg")) == 0
     shards = sorted((out / "samples").glob("*/*.parquet"))
     assert shards
@@ -156,3 +157,28 @@ def test_a_removed_segment_leaves_dataset_json_and_the_manifests(first, tmp_path
     assert not list((out / "samples" / "validation").glob("*.parquet"))
     assert (out / "_stale" / "validation" / gone / "samples.parquet").is_file()
     _verified(out)
+
+
+def test_a_broken_then_repaired_input_is_dropped_then_re_extracted(first, tmp_path, capsys):
+    inp0, _ = first
+    inp = tmp_path / "input"
+    shutil.copytree(inp0, inp, copy_function=shutil.copy2)
+    out = tmp_path / "out"
+    toml = _toml(tmp_path / "a.toml")
+    assert _run(inp, out, toml) == 0
+    pose_file = sorted((inp / "training" / "vehicle_pose").glob("*.parquet"))[0]
+    segment = pose_file.stem
+    kept = tmp_path / "kept.parquet"
+    shutil.move(pose_file, kept)  # the segment can no longer be read
+    assert _run(inp, out, toml) == 1
+    dataset = json.loads((out / "dataset.json").read_text())
+    assert segment not in dataset["segments"]
+    assert not (out / "samples" / "training" / f"{segment}.parquet").exists()  # no old shard left behind
+    assert segment not in (out / "splits" / "train.jsonl").read_text()
+    shutil.copy(kept, pose_file)  # repaired (a new modification time)
+    assert _run(inp, out, toml) == 0
+    dataset = json.loads((out / "dataset.json").read_text())
+    assert segment in dataset["segments"] and dataset["counts"]["failed_segments"] == 0
+    assert segment in (out / "splits" / "train.jsonl").read_text()
+    _verified(out)
+    capsys.readouterr()
