@@ -286,6 +286,9 @@ class VerifyConfig:
     min_parallax_px: float = _f(1.5, "data checks: off-road points need at least this residual flow (pixels)")
     offroad_max_ratio: float = _f(1.0, "data checks: off-road |I_t - I_s^w| at p_t + u_res over at p_t: below this")
     road_height_p95_m: float = _f(0.05, "data checks: labelled road points' |height| p95 at most this (metres)")
+    lidar_shift_tol_m: float = _f(
+        0.12, "data checks: LiDAR depth edges must align best with image edges within this camera shift (metres)"
+    )
     max_failures: int = _f(20, "print at most this many failures (all are counted)")
 
 

@@ -16,7 +16,20 @@ split:
   ``p_t + u_res(stored gamma)`` matches the target better than at ``p_t`` (gamma = 0);
 - ``data_road_plane``: labelled road points stand on the plane: ``|height|`` p95 under ``road_height_p95_m``
   (samples on the ``prior`` plane, the camera mounting rather than a fit, are not checkable here);
-- ``data_warp``: every sample's re-warp reduces its road error.
+- ``data_warp``: every sample's re-warp reduces its road error;
+- ``data_lidar_edges``: the LiDAR ground truth lies where the target image shows it. The depth edges of the
+  ground truth (neighbouring points within 2 px whose depths differ by a factor ``EDGE_DEPTH_RATIO``; the near
+  point stands on the occluding contour) must sit on intensity edges of ``I_t``. The points are re-projected
+  with the camera moved by ``delta`` along its optical axis (``p' = K (X + delta e_z) / (Z + delta)``, the
+  stored depths; a point at radius ``r`` px moves by about ``r delta / Z``), ``delta`` over
+  :data:`LIDAR_SHIFTS_M`; the mean gradient magnitude of ``I_t`` at the near points must peak within
+  ``lidar_shift_tol_m`` of 0. Ground-truth poses taken at the wrong time (a pose-time offset: the car moves alike
+  in both images, so T and H stay right, but every LiDAR point is seen from a camera ``v dt`` off) move the peak
+  by ``v dt``: measured +-0.19 to 0.28 m for 20 ms at 10 m/s, 0.02 to 0.06 m on the clean synthetic build. Only
+  edges of static objects count (their source pixel, predicted from the stored depth, R and T, matches ``I_t``
+  better than the same pixel in ``I_s``: objects moving with the car, whose LiDAR points were captured at another
+  time than the image, are left out), and only edges with at least ``EDGE_MIN_SENSITIVITY`` px of motion per
+  metre of shift.
 
 A segment (or sample) with too little texture or motion for a check is "not checkable" with its reason
 (``Report.unchecked``), never passed silently.
@@ -59,6 +72,22 @@ MIN_SIGNAL = 0.004
 MIN_SENSITIVITY = 1e-3
 #: Fewest points a check needs in a segment.
 MIN_POINTS = 30
+#: LiDAR edge check: camera shifts along the optical axis scanned (metres; 0 must be the best, to tolerance).
+LIDAR_SHIFTS_M = np.round(np.arange(-0.5, 0.5 + 1e-9, 0.05), 3)
+#: A depth edge: neighbouring ground-truth points whose depths differ by at least this factor.
+EDGE_DEPTH_RATIO = 1.25
+#: Neighbour offsets (du, dv) px searched for depth edges (half the 5 x 5 neighbourhood; the other half mirrors).
+EDGE_OFFSETS_PX = ((1, 0), (2, 0), (0, 1), (0, 2), (1, 1), (1, -1), (2, 1), (2, -1), (1, 2), (-1, 2))
+#: Near points of depth edges up to this depth (metres); farther ones barely move with the shift.
+EDGE_MAX_DEPTH_M = 30.0
+#: Edges used: at least this image motion per metre of shift (r / Z, px per metre).
+EDGE_MIN_SENSITIVITY = 5.0
+#: Static test of an edge: its predicted source pixel must move at least this far (px) to tell static from moving.
+EDGE_MIN_FLOW_PX = 2.0
+#: Gaussian blur of I_t before its gradient is taken (px).
+EDGE_BLUR_PX = 0.8
+#: The gradient-magnitude curve over the shifts must rise by this fraction of its peak, or it shows no edge.
+EDGE_MIN_CONTRAST = 0.1
 
 
 @dataclass(frozen=True)
@@ -170,6 +199,9 @@ class _Segment:
     samples: int = 0
     prior_planes: int = 0  # samples with labelled road points whose plane is the prior (not fitted)
     quiet: int = 0  # samples with too little signal
+    edge_scores: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(LIDAR_SHIFTS_M.size))  # summed
+    edge_points: int = 0  # static depth-edge points used
+    edge_moving: int = 0  # depth-edge points left out as moving (or not telling)
 
 
 def _road_pixels(row: dict[str, Any], W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
@@ -180,6 +212,101 @@ def _road_pixels(row: dict[str, Any], W: int, H: int) -> tuple[np.ndarray, np.nd
     inside = (col >= BORDER_PX) & (col < W - BORDER_PX) & (rr >= BORDER_PX) & (rr < H - BORDER_PX)
     keep = road & inside
     return rr[keep], col[keep]
+
+
+def _depth_edges(col: np.ndarray, rr: np.ndarray, depth_m: np.ndarray, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """Depth edges of the ground truth: pairs of points on neighbouring pixels whose depths jump.
+
+    Args:
+        col, rr: (N,) int64 pixel column and row of every ground-truth point (one point per pixel).
+        depth_m: (N,) float64 z-depths.
+        W, H: image size.
+
+    Returns:
+        ``(near, far)``: (M,) int64 indices of the near and the far point of every pair (within
+        :data:`EDGE_OFFSETS_PX`, depth ratio >= :data:`EDGE_DEPTH_RATIO`, near point within
+        :data:`EDGE_MAX_DEPTH_M`).
+    """
+    index = np.full((H, W), -1, np.int64)
+    index[rr, col] = np.arange(col.size)
+    near, far = [], []
+    for du, dv in EDGE_OFFSETS_PX:
+        c2, r2 = col + du, rr + dv
+        ok = (c2 >= 0) & (c2 < W) & (r2 >= 0) & (r2 < H)
+        j = np.full(col.size, -1, np.int64)
+        j[ok] = index[r2[ok], c2[ok]]
+        i = np.flatnonzero(j >= 0)
+        j = j[i]
+        zi, zj = depth_m[i], depth_m[j]
+        jump = np.maximum(zi, zj) >= EDGE_DEPTH_RATIO * np.minimum(zi, zj)
+        near.append(np.where(zi < zj, i, j)[jump])
+        far.append(np.where(zi < zj, j, i)[jump])
+    a, b = np.concatenate(near), np.concatenate(far)
+    keep = depth_m[a] <= EDGE_MAX_DEPTH_M
+    return a[keep], b[keep]
+
+
+def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_s: np.ndarray, seg: _Segment) -> None:
+    """Gather the LiDAR edge check of one sample: ``I_t``'s gradient magnitude at the static depth-edge points,
+    re-projected for every camera shift of :data:`LIDAR_SHIFTS_M` (see the module docstring).
+
+    Convention: a shift ``delta`` > 0 moves the camera back along its optical axis (``X -> X + delta e_z``); a
+    ground truth made from camera poses taken ``dt`` too late at speed ``v`` peaks at ``delta = v dt``.
+    """
+    W, H = g.width, g.height
+    u, v = np.asarray(row["gt_u_px"], np.float64), np.asarray(row["gt_v_px"], np.float64)
+    z = np.asarray(row["gt_depth_m"], np.float64)
+    col, rr = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    inside = (col >= 0) & (col < W) & (rr >= 0) & (rr < H) & (z > 0) & np.isfinite(z)
+    u, v, z, col, rr = u[inside], v[inside], z[inside], col[inside], rr[inside]
+    if u.size == 0:
+        return
+    a, b = _depth_edges(col, rr, z, W, H)
+    fx, fy, cx, cy = g.K[0, 0], g.K[1, 1], g.K[0, 2], g.K[1, 2]
+    a = a[np.hypot(u[a] - cx, v[a] - cy) / z[a] >= EDGE_MIN_SENSITIVITY]
+    a = np.unique(a)  # a near point is one sample of its contour, however many far neighbours it has
+    if a.size == 0:
+        return
+    # Static: the source pixel predicted from the stored depth and (R, T) matches I_t better than no motion.
+    X_t = np.column_stack([(u[a] - cx) / fx * z[a], (v[a] - cy) / fy * z[a], z[a]])
+    X_s = (X_t - g.T) @ g.R  # R^T (X_t - T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        qu, qv = fx * X_s[:, 0] / X_s[:, 2] + cx, fy * X_s[:, 1] / X_s[:, 2] + cy
+    blur_t = cv2.GaussianBlur(grey_t, (0, 0), EDGE_BLUR_PX)
+    blur_s = cv2.GaussianBlur(grey_s, (0, 0), EDGE_BLUR_PX)
+    err_static = np.zeros(a.size)
+    err_still = np.zeros(a.size)
+    for du in range(-2, 3):  # 5 x 5 patches
+        for dv in range(-2, 3):
+            at_t = _sample(blur_t, u[a] + du, v[a] + dv)
+            err_static += np.abs(at_t - _sample(blur_s, qu + du, qv + dv))
+            err_still += np.abs(at_t - _sample(blur_s, u[a] + du, v[a] + dv))
+    ok = np.isfinite(qu) & np.isfinite(qv) & (X_s[:, 2] > 0) & (np.hypot(qu - u[a], qv - v[a]) >= EDGE_MIN_FLOW_PX)
+    ok &= (qu >= BORDER_PX) & (qu <= W - 1 - BORDER_PX) & (qv >= BORDER_PX) & (qv <= H - 1 - BORDER_PX)
+    static = ok & (err_static < err_still)
+    seg.edge_moving += int(a.size - static.sum())
+    a = a[static]
+    if a.size == 0:
+        return
+    gradient = np.hypot(cv2.Sobel(blur_t, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(blur_t, cv2.CV_32F, 0, 1, ksize=3))
+    gradient /= 8.0  # grey levels per pixel
+    scores = np.zeros((LIDAR_SHIFTS_M.size, a.size))
+    for k, delta in enumerate(LIDAR_SHIFTS_M):
+        f = z[a] / (z[a] + delta)
+        scores[k] = _sample(gradient, cx + (u[a] - cx) * f, cy + (v[a] - cy) * f)
+    seg.edge_scores += scores.sum(axis=1)
+    seg.edge_points += int(a.size)
+
+
+def _peak_shift(curve: np.ndarray) -> float:
+    """The shift (metres) where a curve over :data:`LIDAR_SHIFTS_M` peaks (parabola through the top three)."""
+    k = int(np.argmax(curve))
+    if 0 < k < curve.size - 1:
+        lo, top, hi = curve[k - 1], curve[k], curve[k + 1]
+        den = lo - 2.0 * top + hi
+        step = float(LIDAR_SHIFTS_M[k + 1] - LIDAR_SHIFTS_M[k])
+        return float(LIDAR_SHIFTS_M[k]) + (0.5 * (lo - hi) / den * step if den < 0 else 0.0)
+    return float(LIDAR_SHIFTS_M[k])
 
 
 def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any) -> None:
@@ -198,6 +325,8 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any) 
             seg.prior_planes += 1
         else:
             seg.road_heights.append(np.asarray(row["gt_height_m"], np.float64)[labelled_road])
+
+    _lidar_edges(row, g, grey_t, grey_s, seg)
 
     rr, cc = _road_pixels(row, W, H)
     if rr.size == 0:
@@ -287,6 +416,28 @@ def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
                                                    f"(must be below {config.offroad_max_ratio:g} x): the stored "
                                                    "gamma does not explain the images")
 
+    # LiDAR depth edges on image edges.
+    if seg.edge_points < MIN_POINTS:
+        report.unchecked.append((where, "data_lidar_edges", f"{seg.edge_points} static LiDAR depth-edge points with "
+                                                            f">= {EDGE_MIN_SENSITIVITY:g} px/m (need {MIN_POINTS}; "
+                                                            f"{seg.edge_moving} left out as moving or not telling)"))
+    else:
+        curve = seg.edge_scores / seg.edge_points
+        top = float(curve.max())
+        if top < MIN_SIGNAL or (top - float(curve.min())) < EDGE_MIN_CONTRAST * top:
+            report.unchecked.append((where, "data_lidar_edges", f"the target shows no edge at the LiDAR depth edges "
+                                                                f"(gradient {curve.min():.4f} to {top:.4f} over the "
+                                                                "camera shifts)"))  # fmt: skip
+        else:
+            best = _peak_shift(curve)
+            report.measure("data: LiDAR depth edges, best camera shift |m|", abs(best), where)
+            if not abs(best) <= config.lidar_shift_tol_m:
+                report.fail(where, "data_lidar_edges", f"{seg.edge_points} static LiDAR depth edges align best with "
+                                                       f"the target's edges with the camera moved {best:+.3f} m "
+                                                       f"along its axis (tolerance {config.lidar_shift_tol_m:g} m): "
+                                                       "the ground truth is not where the image shows it (a "
+                                                       "pose-time offset?)")
+
     # Labelled road points on the plane.
     if not seg.road_heights:
         reason = "no labelled road point (no lidar_segmentation labels)"
@@ -312,7 +463,8 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
         rows = list(iter_sample_rows(shard, columns=[
             "sample_id", "intrinsics", "target_from_source", "plane_normal_source", "camera_height_source_m",
             "width", "height", "image_target", "image_source", "image_source_warped", "gt_u_px", "gt_v_px",
-            "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera", "plane_source"]))  # fmt: skip
+            "gt_depth_m", "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera",
+            "plane_source"]))  # fmt: skip
     except (OSError, ValueError, KeyError, pa.ArrowException) as exc:  # the schema check names the defect
         report.unchecked.append((rel, "data", f"shard not readable for the data checks: {exc}"))
         return
