@@ -25,7 +25,8 @@ split:
   :data:`LIDAR_SHIFTS_M`; the mean gradient magnitude of ``I_t`` at the near points must peak within
   ``lidar_shift_tol_m`` of 0. Ground-truth poses taken at the wrong time (a pose-time offset: the car moves alike
   in both images, so T and H stay right, but every LiDAR point is seen from a camera ``v dt`` off) move the peak
-  by ``v dt``: measured +-0.19 to 0.28 m for 20 ms at 10 m/s, 0.02 to 0.06 m on the clean synthetic build. Only
+  by ``v dt``: measured +0.19 to +0.22 m for +20 ms at 10 m/s (-0.19 to -0.25 m for -20 ms), 0.012 and 0.035 m
+  on the two segments of the clean synthetic build (240 x 128). Only
   edges of static objects count (their source pixel, predicted from the stored depth, R and T, matches ``I_t``
   better than the same pixel in ``I_s``: objects moving with the car, whose LiDAR points were captured at another
   time than the image, are left out), and only edges with at least ``EDGE_MIN_SENSITIVITY`` px of motion per
@@ -75,13 +76,13 @@ MIN_POINTS = 30
 #: LiDAR edge check: camera shifts along the optical axis scanned (metres; 0 must be the best, to tolerance).
 LIDAR_SHIFTS_M = np.round(np.arange(-0.5, 0.5 + 1e-9, 0.05), 3)
 #: A depth edge: neighbouring ground-truth points whose depths differ by at least this factor.
-EDGE_DEPTH_RATIO = 1.25
+EDGE_DEPTH_RATIO = 1.15
 #: Neighbour offsets (du, dv) px searched for depth edges (half the 5 x 5 neighbourhood; the other half mirrors).
 EDGE_OFFSETS_PX = ((1, 0), (2, 0), (0, 1), (0, 2), (1, 1), (1, -1), (2, 1), (2, -1), (1, 2), (-1, 2))
 #: Near points of depth edges up to this depth (metres); farther ones barely move with the shift.
 EDGE_MAX_DEPTH_M = 30.0
 #: Edges used: at least this image motion per metre of shift (r / Z, px per metre).
-EDGE_MIN_SENSITIVITY = 5.0
+EDGE_MIN_SENSITIVITY = 3.0
 #: Static test of an edge: its predicted source pixel must move at least this far (px) to tell static from moving.
 EDGE_MIN_FLOW_PX = 2.0
 #: Gaussian blur of I_t before its gradient is taken (px).

@@ -37,7 +37,9 @@ def test_the_clean_build_passes_every_data_check(clean):
     for key in ("data: photometric, stored error / best perturbed", "data: off-road error at p_t + u_res / at p_t",
                 "data: labelled road |height| p95 (m)", "data: road error warped / unwarped"):  # fmt: skip
         assert key in report.worst
-    # Measured: stored / best perturbed 0.989, off-road 0.42, road |height| p95 0.006 m, warped / unwarped 0.30.
+    assert "data: LiDAR depth edges, best camera shift |m|" in report.worst
+    # Measured: stored / best perturbed 0.989, off-road 0.42, road |height| p95 0.006 m, warped / unwarped 0.30,
+    # LiDAR edges best camera shift 0.035 m.
     assert report.worst["data: photometric, stored error / best perturbed"][0] < 1.0
     assert report.worst["data: off-road error at p_t + u_res / at p_t"][0] < 0.6
     # The validation segment has no labels: its plane check is not checkable, and says so.
@@ -99,6 +101,7 @@ def test_a_segment_without_texture_is_not_checkable_never_passed(clean, tmp_path
     assert not {f for f in failed if f[0] == segment}
     unchecked = {(w, c) for w, c, _ in report.unchecked}
     assert (segment, "data_photometric") in unchecked and (segment, "data_offroad") in unchecked
+    assert (segment, "data_lidar_edges") in unchecked
     sid = next(iter_sample_rows(shard, columns=["sample_id"]))["sample_id"]
     assert (sid, "data_warp") in unchecked
     assert "not checkable" in report.text(out)
@@ -128,20 +131,41 @@ def test_data_checks_can_be_turned_off(clean, tmp_path):
     shutil.rmtree(out)
 
 
-@pytest.mark.xfail(strict=True, reason="a constant 20 ms pose-time offset leaves T and H unchanged (the car moves "
-                   "alike in both frames); it moves the LiDAR ground truth ~0.2 m along the motion, which these "
-                   "image-pair checks cannot see at 240 x 128 (measured: photometric ratio 0.9885 vs 0.989 clean)")
-def test_a_pose_time_offset_fails(synth_root, tmp_path_factory, tmp_path):
-    """The camera-time poses of every image taken 20 ms late (extract's poses.parquet rewritten, build-samples
-    redone): at 10 m/s the ground truth moves 0.2 m (GT depth at the same pixel off by a median 0.12-0.16 m)."""
+@pytest.fixture(scope="module")
+def pose_time_offset(synth_root, tmp_path_factory):
+    """The clean build with the camera-time poses of every image taken 20 ms late (extract's poses.parquet
+    rewritten, build-samples redone): at 10 m/s every pose is 0.2 m ahead along the trajectory; T and H stay the
+    same to 1e-4 m, the LiDAR ground truth moves (GT depth at the same pixel off by a median 0.12-0.16 m)."""
     from rp2build.stages import build_samples
     from tests.stages.samples_helpers import build_config, staged
 
-    out = copy_out(staged(synth_root, tmp_path_factory), tmp_path / "out")
+    out = copy_out(staged(synth_root, tmp_path_factory), tmp_path_factory.mktemp("offset") / "out")
     for unit in sorted((out / "extract").glob("*/*")):
         if unit.is_dir():
             corrupt.offset_pose_times(unit, 0.020)
     assert build_samples.run(build_config(out)) == 0
-    _, failed = _data_failures(out)
-    for segment in _segments(out):
-        assert any(where == segment for where, _ in failed), sorted(failed)
+    return out
+
+
+def _lidar_shifts(report):
+    """Segment -> the camera shift (m) at which the LiDAR depth edges align best, from the failure messages."""
+    return {where: float(msg.split("camera moved ")[1].split(" m")[0]) for where, check, msg in report.failures
+            if check == "data_lidar_edges"}  # fmt: skip
+
+
+def test_a_pose_time_offset_fails_the_lidar_edge_check(clean, pose_time_offset, capsys):
+    clean_report, _ = _data_failures(clean)
+    noise_m = clean_report.worst["data: LiDAR depth edges, best camera shift |m|"][0]
+    report, failed = _data_failures(pose_time_offset)
+    shifts = _lidar_shifts(report)
+    with capsys.disabled():
+        print(f"\nLiDAR edge check, best camera shift: clean build |shift| <= {noise_m:.3f} m; 20 ms pose-time "
+              f"offset: {', '.join(f'{w.split(chr(47))[0]} {s:+.3f} m' for w, s in sorted(shifts.items()))} "
+              f"(tolerance {VerifyConfig.lidar_shift_tol_m:g} m)")
+    # Measured: clean 0.035 m (training) / 0.012 m (validation); offset +0.224 / +0.192 m (0.2 m expected).
+    assert noise_m < VerifyConfig.lidar_shift_tol_m / 2
+    for segment in _segments(pose_time_offset):
+        assert (segment, "data_lidar_edges") in failed, sorted(failed)
+        assert 0.12 < shifts[segment] < 0.35  # the sign and size of the offset: 20 ms at 10 m/s, camera ahead
+    assert not {c for _, c, _ in report.failures} & {"homography", "plane", "residual_flow", "gamma"}
+    assert f"{_segments(pose_time_offset)[0]}: data_lidar_edges:" in report.text(pose_time_offset)
