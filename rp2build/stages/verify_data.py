@@ -25,12 +25,11 @@ split:
   :data:`LIDAR_SHIFTS_M`; the mean gradient magnitude of ``I_t`` at the near points must peak within
   ``lidar_shift_tol_m`` of 0. Ground-truth poses taken at the wrong time (a pose-time offset: the car moves alike
   in both images, so T and H stay right, but every LiDAR point is seen from a camera ``v dt`` off) move the peak
-  by ``v dt``: measured +0.19 to +0.22 m for +20 ms at 10 m/s (-0.19 to -0.25 m for -20 ms), 0.012 and 0.035 m
-  on the two segments of the clean synthetic build (240 x 128). Only
-  edges of static objects count (their source pixel, predicted from the stored depth, R and T, matches ``I_t``
-  better than the same pixel in ``I_s``: objects moving with the car, whose LiDAR points were captured at another
-  time than the image, are left out), and only edges with at least ``EDGE_MIN_SENSITIVITY`` px of motion per
-  metre of shift.
+  by ``v dt``: measured +0.19 to +0.22 m for +20 ms at 10 m/s (-0.19 to -0.25 m for -20 ms), 0.012 and
+  0.035 m on the two segments of the clean synthetic build (240 x 128). Only edges of static objects count
+  (their source pixel, predicted from the stored depth, R and T, matches ``I_t`` better than the same pixel in
+  ``I_s``: objects moving with the car, whose LiDAR points were captured at another time than the image, are
+  left out), and only edges with at least ``EDGE_MIN_SENSITIVITY`` px of motion per metre of shift.
 
 A segment (or sample) with too little texture or motion for a check is "not checkable" with its reason
 (``Report.unchecked``), never passed silently.
