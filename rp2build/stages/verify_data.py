@@ -425,9 +425,11 @@ def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
         curve = seg.edge_scores / seg.edge_points
         top = float(curve.max())
         if top < MIN_SIGNAL or (top - float(curve.min())) < EDGE_MIN_CONTRAST * top:
-            report.unchecked.append((where, "data_lidar_edges", f"the target shows no edge at the LiDAR depth edges "
-                                                                f"(gradient {curve.min():.4f} to {top:.4f} over the "
-                                                                "camera shifts)"))  # fmt: skip
+            report.unchecked.append((where, "data_lidar_edges", f"no camera shift within +-{LIDAR_SHIFTS_M[-1]:g} m "
+                                                                f"puts the LiDAR depth edges on edges of the target "
+                                                                f"(gradient {curve.min():.4f} to {top:.4f}): the "
+                                                                "silhouettes show no contrast, or the ground truth "
+                                                                "is off by more than the scan reaches"))  # fmt: skip
         else:
             best = _peak_shift(curve)
             report.measure("data: LiDAR depth edges, best camera shift |m|", abs(best), where)
