@@ -25,11 +25,12 @@ split:
   :data:`LIDAR_SHIFTS_M`; the mean gradient magnitude of ``I_t`` at the near points must peak within
   ``lidar_shift_tol_m`` of 0. Ground-truth poses taken at the wrong time (a pose-time offset: the car moves alike
   in both images, so T and H stay right, but every LiDAR point is seen from a camera ``v dt`` off) move the peak
-  by ``v dt``: measured +0.19 to +0.22 m for +20 ms at 10 m/s (-0.19 to -0.25 m for -20 ms), 0.012 and
-  0.035 m on the two segments of the clean synthetic build (240 x 128). Only edges of static objects count
-  (their source pixel, predicted from the stored depth, R and T, matches ``I_t`` better than the same pixel in
-  ``I_s``: objects moving with the car, whose LiDAR points were captured at another time than the image, are
-  left out), and only edges with at least ``EDGE_MIN_SENSITIVITY`` px of motion per metre of shift.
+  by ``v dt``: measured +0.19 m for +20 ms at 10 m/s (-0.21 and -0.25 m for -20 ms), 0.006 and 0.028 m on
+  the two segments of the clean synthetic build (240 x 128). Only edges of static objects count: a 5 x 5 patch
+  ``EDGE_INSIDE_PX`` inside the near object (away from the far neighbour) must match the source where the stored
+  depth and (R, T) put it better than at the same pixel; objects moving with the car, whose LiDAR points were
+  captured at another time than the image (measured: 0.2 m off on the clean build), are left out. Only edges
+  with at least ``EDGE_MIN_SENSITIVITY`` px of motion per metre of shift count.
 
 A segment (or sample) with too little texture or motion for a check is "not checkable" with its reason
 (``Report.unchecked``), never passed silently.
@@ -84,6 +85,8 @@ EDGE_MAX_DEPTH_M = 30.0
 EDGE_MIN_SENSITIVITY = 3.0
 #: Static test of an edge: its predicted source pixel must move at least this far (px) to tell static from moving.
 EDGE_MIN_FLOW_PX = 2.0
+#: Static test of an edge: its patch is centred this far inside the near object (px from the contour point).
+EDGE_INSIDE_PX = 4.0
 #: Gaussian blur of I_t before its gradient is taken (px).
 EDGE_BLUR_PX = 0.8
 #: The gradient-magnitude curve over the shifts must rise by this fraction of its peak, or it shows no edge.
@@ -250,6 +253,12 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
     """Gather the LiDAR edge check of one sample: ``I_t``'s gradient magnitude at the static depth-edge points,
     re-projected for every camera shift of :data:`LIDAR_SHIFTS_M` (see the module docstring).
 
+    Args:
+        row: the sample row (``gt_u_px``, ``gt_v_px``: (N,) target pixels; ``gt_depth_m``: (N,) z-depths).
+        g: the pair's geometry (K, and R, T for the static test).
+        grey_t, grey_s: (H, W) float32 grey target and source images, 0..1.
+        seg: the segment's gathered sums (``edge_scores``, ``edge_points``, ``edge_moving``), updated.
+
     Convention: a shift ``delta`` > 0 moves the camera back along its optical axis (``X -> X + delta e_z``); a
     ground truth made from camera poses taken ``dt`` too late at speed ``v`` peaks at ``delta = v dt``.
     """
@@ -263,12 +272,17 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
         return
     a, b = _depth_edges(col, rr, z, W, H)
     fx, fy, cx, cy = g.K[0, 0], g.K[1, 1], g.K[0, 2], g.K[1, 2]
-    a = a[np.hypot(u[a] - cx, v[a] - cy) / z[a] >= EDGE_MIN_SENSITIVITY]
-    a = np.unique(a)  # a near point is one sample of its contour, however many far neighbours it has
+    sensitive = np.hypot(u[a] - cx, v[a] - cy) / z[a] >= EDGE_MIN_SENSITIVITY
+    a, first = np.unique(a[sensitive], return_index=True)  # a near point is one sample of its contour
+    b = b[sensitive][first]
     if a.size == 0:
         return
-    # Static: the source pixel predicted from the stored depth and (R, T) matches I_t better than no motion.
-    X_t = np.column_stack([(u[a] - cx) / fx * z[a], (v[a] - cy) / fy * z[a], z[a]])
+    # Static: a patch on the near object (EDGE_INSIDE_PX from the contour, away from the far neighbour) matches
+    # the source where the stored depth and (R, T) put it better than at the same pixel (moving with the car).
+    away = np.column_stack([u[a] - u[b], v[a] - v[b]])
+    away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
+    pu, pv = u[a] + EDGE_INSIDE_PX * away[:, 0], v[a] + EDGE_INSIDE_PX * away[:, 1]
+    X_t = np.column_stack([(pu - cx) / fx * z[a], (pv - cy) / fy * z[a], z[a]])
     X_s = (X_t - g.T) @ g.R  # R^T (X_t - T)
     with np.errstate(divide="ignore", invalid="ignore"):
         qu, qv = fx * X_s[:, 0] / X_s[:, 2] + cx, fy * X_s[:, 1] / X_s[:, 2] + cy
@@ -278,10 +292,10 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
     err_still = np.zeros(a.size)
     for du in range(-2, 3):  # 5 x 5 patches
         for dv in range(-2, 3):
-            at_t = _sample(blur_t, u[a] + du, v[a] + dv)
+            at_t = _sample(blur_t, pu + du, pv + dv)
             err_static += np.abs(at_t - _sample(blur_s, qu + du, qv + dv))
-            err_still += np.abs(at_t - _sample(blur_s, u[a] + du, v[a] + dv))
-    ok = np.isfinite(qu) & np.isfinite(qv) & (X_s[:, 2] > 0) & (np.hypot(qu - u[a], qv - v[a]) >= EDGE_MIN_FLOW_PX)
+            err_still += np.abs(at_t - _sample(blur_s, pu + du, pv + dv))
+    ok = np.isfinite(qu) & np.isfinite(qv) & (X_s[:, 2] > 0) & (np.hypot(qu - pu, qv - pv) >= EDGE_MIN_FLOW_PX)
     ok &= (qu >= BORDER_PX) & (qu <= W - 1 - BORDER_PX) & (qv >= BORDER_PX) & (qv <= H - 1 - BORDER_PX)
     static = ok & (err_static < err_still)
     seg.edge_moving += int(a.size - static.sum())
