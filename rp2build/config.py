@@ -44,8 +44,15 @@ class SamplingConfig:
     """
 
     source_offset: int = _f(1, "source frame = target frame index minus this (1: s = t - 1; negative: a later frame)")
-    pairs_training: int = _f(16, "pairs per segment of the training split, evenly spaced; 0 keeps every pair")
-    pairs_validation: int = _f(7, "pairs per segment of the validation split (and testing); 0 keeps every pair")
+    spacing: Literal["count", "stride"] = _f(
+        "count", "count: pairs_* pairs per segment, evenly spaced; stride: one pair every stride_* usable pairs"
+    )
+    pairs_training: int = _f(16, "spacing = count: pairs per segment of the training split; 0 keeps every pair")
+    pairs_validation: int = _f(7, "spacing = count: pairs per segment of validation (and testing); 0 keeps every pair")
+    stride_training: float = _f(
+        12.125, "spacing = stride: usable pairs per sample in the training split (may be fractional; <= 1 keeps all)"
+    )
+    stride_validation: float = _f(31.1, "spacing = stride: the same for validation (and testing)")
     min_baseline_m: float = _f(0.2, "skip pairs whose camera centres are closer than this (metres)")
     cameras: tuple[int, ...] = _f((1,), "Waymo CameraName ids (FRONT=1 ... SIDE_RIGHT=5); each its own samples")
 
@@ -227,6 +234,10 @@ class BuildSamplesConfig:
     crop: tuple[int, int, int, int] = _f((0, 256, 1920, 1024), "crop of the undistorted image: x0, y0, width, height")
     resize: tuple[int, int] = _f((960, 512), "size of the stored images after the crop: width, height")
     interpolation: Literal["lanczos", "linear", "area"] = _f("lanczos", "resampling filter of the resize")
+    antialias: Literal["sinc", "none"] = _f(
+        "sinc", "prefilter of the raw image before the one remap when it is reduced (sinc: a Lanczos-3 windowed sinc "
+        "at 0.9 x the output's Nyquist limit, no aliasing; none: the remap alone, which aliases); area takes none"
+    )
     image_format: Literal["png", "jpeg"] = _f("png", "encoding of the stored images (png is lossless)")
     plane: Literal["lidar", "prior"] = _f("lidar", "lidar: fitted road plane; prior: camera mounting only, no LiDAR")
     shutter: Literal["auto", "global"] = _f(
@@ -287,6 +298,17 @@ class VerifyConfig:
     capture_points: int = _f(512, "rolling shutter: ground-truth points per sample checked (identity 6, gamma)")
     projection_max_median_px: float = _f(
         1.0, "lidar_camera_projection self-check: largest median offset (px) of a segment's camera"
+    )
+    check_data: bool = _f(True, "check the stored geometry against the images (photometric optimum, off-road, plane)")
+    data_samples: int = _f(8, "data checks: at most this many samples per segment, evenly spaced (0: all)")
+    photometric_tol: float = _f(
+        0.005, "data checks: a perturbed geometry may not lower the segment's road error by more than this fraction"
+    )
+    min_parallax_px: float = _f(1.5, "data checks: off-road points need at least this residual flow (pixels)")
+    offroad_max_ratio: float = _f(1.0, "data checks: off-road |I_t - I_s^w| at p_t + u_res over at p_t: below this")
+    road_height_p95_m: float = _f(0.05, "data checks: labelled road points' |height| p95 at most this (metres)")
+    lidar_shift_tol_m: float = _f(
+        0.12, "data checks: LiDAR depth edges must align best with image edges within this camera shift (metres)"
     )
     max_failures: int = _f(20, "print at most this many failures (all are counted)")
 

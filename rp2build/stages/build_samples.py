@@ -3,10 +3,12 @@
 For each extracted segment (one unit of work, marker ``OUT/build_samples/<split>/<segment>/_DONE.json``) and
 each planned pair ``(camera, target t, source s)`` of its ``segment.json``, in order of ``(t, camera)``:
 
-1. decode both JPEGs (:func:`_raw_image`); undistort, crop and resize in one ``cv2.remap`` with the configured
-   filter (maps built once per camera; the area filter alone needs a ``cv2.resize`` after the remap); the stored
-   ``K`` is ``raw.undistorted().cropped(...).resized(...)``. A frame that is the source of one pair and the target
-   of the next (``s = t - 1``) is decoded, resampled and encoded once for both;
+1. decode both JPEGs (:func:`_raw_image`); low-pass the raw image for the reduction (``antialias``,
+   :mod:`rp2build.imaging`: every resampling starts from this prefiltered raw image); undistort, crop and resize in
+   one ``cv2.remap`` with the configured filter (maps built once per camera; the area filter alone needs a
+   ``cv2.resize`` after the remap); the stored ``K`` is ``raw.undistorted().cropped(...).resized(...)``. A frame
+   that is the source of one pair and the target of the next (``s = t - 1``) is decoded, resampled and encoded
+   once for both;
 2. each image's camera at any time (:mod:`rp2build.geometry.rolling_shutter`: the image pose, its velocities
    and the readout timing the data declares; ``[build_samples] shutter = "global"`` assumes a global shutter);
    ``target_from_source`` from the two **reference** poses (at the time of the principal-point column), as a
@@ -63,8 +65,10 @@ from rp2build.geometry.ground_truth import (  # noqa: F401  (LidarSpacing, visib
 )
 from rp2build.geometry.parallax import apply_homography, road_homography
 from rp2build.geometry.plane import Plane, plane_in_camera
-from rp2build.io.atomic import is_done, mark_done, read_json, read_marker, reset_unit, write_bytes, write_json
+from rp2build.imaging import prepare_raw_image
+from rp2build.io.atomic import is_done, mark_done, read_json, reset_unit, write_bytes, write_json
 from rp2build.io.npz import npz_bytes
+from rp2build.io.provenance import Provenance, current_marker, invalidate, stage_fields, unit_key
 from rp2build.io.samples import ShardWriter, encode_image, table_rows
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
@@ -267,6 +271,8 @@ class _CameraSetup:
     map_x: np.ndarray  # (H, W) float32 raw pixels of the remap's output (the stored image, or the crop)
     map_y: np.ndarray
     remap_interpolation: int  # cv2 flag of the remap
+    scale_x: float  # stored pixels per raw pixel along u (resize / crop), for the anti-aliasing prefilter
+    scale_y: float
     resize: bool  # a cv2.resize (area filter) follows the remap
     valid: np.ndarray  # (H, W) uint8 255 where the stored image has data from the raw image (eroded)
     optical_from_vehicle_cam: np.ndarray  # (4, 4) inv(vehicle_from_cam @ CAM_FROM_OPTICAL)
@@ -304,7 +310,7 @@ def _camera_setup(camera: int, cal: dict[str, Any], config: BuildSamplesConfig) 
     vehicle_from_optical = vehicle_from_cam @ CAM_FROM_OPTICAL
     return _CameraSetup(
         camera=camera, raw=raw, stored=stored, map_x=map_x, map_y=map_y, remap_interpolation=flag, resize=two_pass,
-        valid=valid,
+        scale_x=config.resize[0] / cw, scale_y=config.resize[1] / ch, valid=valid,
         optical_from_vehicle_cam=invert_rigid(vehicle_from_optical), vehicle_from_optical=vehicle_from_optical,
         readout_direction=int(cal.get("rolling_shutter_direction", rs.GLOBAL_SHUTTER)),
     )  # fmt: skip
@@ -327,13 +333,15 @@ def _raw_image(jpeg: bytes, cam: _CameraSetup, where: str) -> np.ndarray:
 
 
 def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, where: str) -> np.ndarray:
-    """Decode, then undistort + crop + resize in one remap (area filter: remap, then resize): the stored
-    (H, W, 3) uint8 BGR image."""
-    return _stored_from_raw(_raw_image(jpeg, cam, where), cam, config)
+    """Decode, prefilter for the reduction (:func:`rp2build.imaging.prepare_raw_image`), then undistort + crop +
+    resize in one remap (area filter: remap, then resize): the stored (H, W, 3) uint8 BGR image."""
+    raw = prepare_raw_image(_raw_image(jpeg, cam, where), cam.scale_x, cam.scale_y, config)
+    return _stored_from_raw(raw, cam, config)
 
 
 def _stored_from_raw(img: np.ndarray, cam: _CameraSetup, config: BuildSamplesConfig) -> np.ndarray:
-    """The stored image of a raw decoded image (:func:`_raw_image`)."""
+    """The stored image of a raw decoded, prefiltered image (:func:`_raw_image`, then
+    :func:`rp2build.imaging.prepare_raw_image`)."""
     out = cv2.remap(img, cam.map_x, cam.map_y, cam.remap_interpolation, borderMode=cv2.BORDER_CONSTANT,
                     borderValue=0)  # fmt: skip
     if cam.resize:
@@ -715,7 +723,8 @@ class _SegmentBuilder:
             if row is None:
                 raise InputError(f"images.parquet has no image of frame {key[0]} camera {key[1]}",
                                  segment=self.task.segment, path=str(images.path))
-            raw = _raw_image(row["jpeg"], cam, f"frame {key[0]} camera {key[1]}")
+            raw = prepare_raw_image(_raw_image(row["jpeg"], cam, f"frame {key[0]} camera {key[1]}"),
+                                    cam.scale_x, cam.scale_y, self.config)
             processed[key] = _FrameImage(_stored_from_raw(raw, cam, self.config), self.config, raw)
         return processed[key]
 
@@ -889,13 +898,30 @@ class _SegmentBuilder:
         return row, arrays
 
 
+def provenance(config: BuildSamplesConfig, split: str, segment: str) -> Provenance:
+    """What a build-samples unit is made from: every config field but where and which, the extract unit and (for
+    ``plane = "lidar"``) the fit-planes unit, by their provenance keys (None while one is not complete)."""
+    out = Path(config.out)
+    inputs = {"extract": unit_key(out / "extract" / split / segment)}
+    if config.plane == "lidar":
+        inputs["fit_planes"] = unit_key(out / "fit_planes" / split / segment)
+    return Provenance(config=stage_fields(config), inputs=inputs)
+
+
 def _build_segment(config: BuildSamplesConfig, task: SegmentTask) -> dict[str, Any]:
     unit = unit_dir(config.out, task.split, task.segment)
-    if is_done(unit):
-        return read_marker(unit)
+    prov = provenance(config, task.split, task.segment)
+    done = current_marker(unit, prov)
+    if done is not None:
+        return done
+    # Not current (another config, or an upstream unit redone or gone): the old shard goes first, so that a
+    # failure below leaves nothing that a manifest could pick up.
+    invalidate(unit)
+    shard_path(config.out, task.split, task.segment).unlink(missing_ok=True)
+    shutil.rmtree(npz_dir(config.out, task.split, task.segment), ignore_errors=True)
     reset_unit(unit)
     info = _SegmentBuilder(config, task).build()
-    mark_done(unit, info)
+    mark_done(unit, {**info, "provenance": prov.as_dict()})
     return info
 
 
@@ -929,7 +955,7 @@ def run(config: BuildSamplesConfig) -> int:
     if not tasks:
         raise StageError(f"{Path(config.out) / 'extract'}: no extracted segment found")
     out = stage_dir(config.out)
-    write_json(out / "_CONFIG.json", config_as_dict(config))
+    write_json(out / "_CONFIG.json", config_as_dict(config), if_changed=True)
     results = run_segments(STAGE, out, tasks, functools.partial(_build_segment, config), config.execution)
     failed = [r for r in results if not r.ok]
     rows = sum(int(r.info.get("rows", 0)) for r in results if r.ok)
