@@ -39,20 +39,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tqdm.auto import tqdm
-
+from rp2build import progress
 from rp2build.config import ExecutionConfig
 from rp2build.errors import Rp2Error, StageError
 from rp2build.io.atomic import write_json
+from rp2build.progress import tqdm
 
-#: Fault injection for tests: ``<stage>:<segment>[:<delay_s>]`` makes the process that runs that segment of
-#: that stage SIGKILL itself ``delay_s`` (default 0.1) seconds into the task, or, with ``RP2BUILD_FAULT_WHEN``
-#: set to a glob pattern, as soon as a path matching it exists (polled every 2 ms): a worker (or, with one
-#: worker, the whole run) dies mid-segment. With ``RP2BUILD_FAULT_ONCE=<path>`` only the first process that
-#: manages to create that file does.
-FAULT_ENV = "RP2BUILD_FAULT_KILL"
-FAULT_WHEN_ENV = "RP2BUILD_FAULT_WHEN"
-FAULT_ONCE_ENV = "RP2BUILD_FAULT_ONCE"
 #: Failure type recorded for a segment whose worker process died more often than ``retries`` allows.
 WORKER_LOST = "WorkerLost"
 _POLL_S = 0.2
@@ -83,6 +75,7 @@ class _Outcome:
     error: str | None = None
     error_type: str | None = None
     traceback: str | None = None
+    file: str | None = None  # the file that caused the failure, when the exception names one
 
 
 def failure_path(stage_dir: str | Path, task: SegmentTask) -> Path:
@@ -110,55 +103,41 @@ def shard_tasks(tasks: Sequence[SegmentTask], num_shards: int, shard_index: int)
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _inject_fault(stage: str, task: SegmentTask) -> None:
-    spec = os.environ.get(FAULT_ENV, "")
-    parts = spec.split(":")
-    if len(parts) < 2 or parts[0] != stage or parts[1] != task.segment:
-        return
-    once = os.environ.get(FAULT_ONCE_ENV)
-    if once:
-        try:
-            os.close(os.open(once, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
-        except FileExistsError:
-            return
-    delay_s = float(parts[2]) if len(parts) > 2 and parts[2] else 0.1
-    pattern = os.environ.get(FAULT_WHEN_ENV)
-
-    def kill() -> None:
-        if pattern:
-            import glob
-
-            deadline = time.monotonic() + 600.0
-            while not glob.glob(pattern) and time.monotonic() < deadline:
-                time.sleep(0.002)
-        else:
-            time.sleep(delay_s)
-        os.kill(os.getpid(), signal.SIGKILL)
-
-    threading.Thread(target=kill, daemon=True).start()
+def _culprit(exc: BaseException) -> str | None:
+    """The file an exception names (``InputError.path``, ``OSError.filename``), through its causes."""
+    while exc is not None:
+        path = getattr(exc, "path", None) or getattr(exc, "filename", None)
+        if isinstance(path, str | os.PathLike) and str(path):
+            return str(path)
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 def _run_task(fn: Callable[[SegmentTask], dict[str, Any]], stage: str, task: SegmentTask) -> _Outcome:
-    """Run one task; an ``Rp2Error`` becomes a failed outcome (other exceptions are bugs and propagate)."""
-    _inject_fault(stage, task)
+    """Run one task; any exception is that segment's failure, with its traceback (the others go on).
+
+    ``KeyboardInterrupt`` and ``SystemExit`` are not failures of a segment and propagate.
+    """
     try:
         info = fn(task)
-    except Rp2Error as exc:
-        return _Outcome(False, {}, str(exc), type(exc).__name__, traceback.format_exc(limit=3))
+    except Exception as exc:
+        message = str(exc) if isinstance(exc, Rp2Error) else f"{type(exc).__name__}: {exc}"
+        return _Outcome(False, {}, message, type(exc).__name__, traceback.format_exc(), _culprit(exc))
     return _Outcome(True, info)
 
 
 def _record(stage: str, stage_dir: str | Path, task: SegmentTask, outcome: _Outcome) -> TaskResult:
     fail_file = failure_path(stage_dir, task)
     if outcome.ok:
-        fail_file.unlink(missing_ok=True)
+        if fail_file.exists():  # (not unlink(missing_ok): that fails on a read-only output)
+            fail_file.unlink()
         return TaskResult(task, True, outcome.info)
     write_json(
         fail_file,
         {"split": task.split, "segment": task.segment, "stage": stage, "error": outcome.error,
-         "type": outcome.error_type, "traceback": outcome.traceback},
+         "type": outcome.error_type, "file": outcome.file, "traceback": outcome.traceback},
     )  # fmt: skip
-    tqdm.write(f"rp2build {stage}: segment {task.segment} failed: {outcome.error}")
+    tqdm.write(f"rp2build {stage}: segment {task.split}/{task.segment} failed: {outcome.error}", file=sys.stderr)
     return TaskResult(task, False, {}, outcome.error)
 
 
@@ -170,62 +149,42 @@ def _lost(attempts: int) -> _Outcome:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Progress from inside pool workers: the stages' inner tqdm bars report to the parent's frame bar
+# Pool workers: progress relayed to the parent's frame bar (rp2build.progress); they die with the parent
 # ----------------------------------------------------------------------------------------------------------
 
-_RELAY: Any = None  # in a pool worker: the queue to the parent (None: discard)
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_WATCH_S = 0.5
 
 
-class _RelayBar:
-    """Stands in for ``tqdm`` inside workers: draws nothing, sends its increments to the parent's frame bar."""
+def _die_with(parent_pid: int) -> None:
+    """End this process as soon as ``parent_pid`` (the main rp2build process) is gone.
 
-    def __init__(self, iterable: Any = None, *args: Any, **kwargs: Any):
-        self.iterable = iterable
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` for the death of the direct parent (the forkserver); everywhere:
+    a daemon thread that polls ``parent_pid`` (a pool worker's parent is the forkserver, not the main process,
+    and a worker blocked on its call queue never notices it is gone).
+    """
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
 
-    def __iter__(self) -> Iterator[Any]:
-        for item in self.iterable:
-            yield item
-            self.update(1)
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
 
-    def update(self, n: float = 1) -> None:
-        if _RELAY is not None and n:
-            with contextlib.suppress(Exception):
-                _RELAY.put(n)
+    def watch() -> None:
+        while True:
+            time.sleep(_WATCH_S)
+            try:
+                os.kill(parent_pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:  # the pid was taken by another user's process: the parent is gone
+                os._exit(1)
 
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> _RelayBar:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        pass
-
-    def __getattr__(self, name: str) -> Callable[..., None]:  # set_postfix, set_description, refresh ...
-        return lambda *a, **k: None
-
-    @staticmethod
-    def write(s: str, file: Any = None, end: str = "\n", nolock: bool = False) -> None:
-        print(s, file=file or sys.stdout, end=end, flush=True)
+    threading.Thread(target=watch, name="rp2build-parent-watch", daemon=True).start()
 
 
-def _install_relay(relay: Any) -> None:
-    """Point the ``tqdm`` of every loaded rp2build module (and of later imports) at :class:`_RelayBar`."""
-    global _RELAY
-    import tqdm.auto as tqdm_auto
-
-    _RELAY = relay
-    original = tqdm_auto.tqdm
-    if original is _RelayBar:
-        return
-    tqdm_auto.tqdm = _RelayBar
-    for name, module in list(sys.modules.items()):
-        if name.startswith("rp2build") and getattr(module, "tqdm", None) is original:
-            module.tqdm = _RelayBar
-
-
-def _init_worker(relay: Any, threads: int) -> None:
-    """Pool worker start: share the cores (OpenCV and Arrow threads) and relay progress to the parent."""
+def _init_worker(relay: Any, threads: int, parent_pid: int) -> None:
+    """Pool worker start: die with the parent, share the cores (OpenCV and Arrow threads), relay progress."""
+    _die_with(parent_pid)
     try:
         import cv2
 
@@ -235,12 +194,12 @@ def _init_worker(relay: Any, threads: int) -> None:
     import pyarrow as pa
 
     pa.set_cpu_count(threads)
-    _install_relay(relay)
+    progress.relay_to(relay)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
 
 
 def _dask_task(fn: Callable[[SegmentTask], dict[str, Any]], stage: str, task: SegmentTask) -> _Outcome:
-    _install_relay(None)  # no bars drawn on the cluster
+    progress.relay_to(None)  # no bars drawn on the cluster
     return _run_task(fn, stage, task)
 
 
@@ -289,7 +248,7 @@ def _local_pool(execution: ExecutionConfig, fn: Any = None, preload: Sequence[st
     relay = ctx.Queue()
     threads = execution.threads or max(1, (os.cpu_count() or 1) // execution.workers)
     executor = ProcessPoolExecutor(
-        max_workers=execution.workers, mp_context=ctx, initializer=_init_worker, initargs=(relay, threads),
+        max_workers=execution.workers, mp_context=ctx, initializer=_init_worker, initargs=(relay, threads, os.getpid()),
         max_tasks_per_child=execution.max_tasks_per_child,
     )  # fmt: skip
     _POOL = _Pool(key, executor, relay)
@@ -440,7 +399,7 @@ def _run_in_pool(stage, stage_dir, tasks, fn, execution: ExecutionConfig, bar) -
                     attempts[i] += 1
                     if attempts[i] <= execution.retries:
                         tqdm.write(f"rp2build {stage}: a worker died while segment {tasks[i].segment} ran; "
-                                   f"retry {attempts[i]} of {execution.retries}")  # fmt: skip
+                                   f"retry {attempts[i]} of {execution.retries}", file=sys.stderr)  # fmt: skip
                         todo.appendleft(i)
                         continue
                     outcome = _lost(attempts[i])
@@ -475,9 +434,10 @@ def _run_on_dask(stage, stage_dir, tasks, fn, execution: ExecutionConfig, bar) -
             i = index[future.key]
             if future.status == "error":
                 exc = future.exception()
-                if type(exc).__name__ != "KilledWorker":
-                    raise exc  # a bug in the task: as in a local run, it propagates
-                outcome = _lost(execution.retries + 1)
+                if type(exc).__name__ == "KilledWorker":
+                    outcome = _lost(execution.retries + 1)
+                else:  # the task itself catches every exception: this one is the cluster's
+                    outcome = _Outcome(False, {}, f"{type(exc).__name__}: {exc}", type(exc).__name__, None)
             else:
                 outcome = future.result()
             results[i] = _record(stage, stage_dir, tasks[i], outcome)
@@ -506,10 +466,10 @@ def run_segments(
         execution: workers, executor, shard (default: one worker, this process, no shards).
 
     Returns:
-        One result per task of this shard, in the order of ``tasks``. A task that raised an ``Rp2Error`` has
-        ``ok=False`` and its message in ``error`` (also written to its failure file), so has a task whose
-        worker process died more than ``execution.retries`` times (type ``WorkerLost``); a success removes an
-        old failure file. Other exceptions are bugs and propagate.
+        One result per task of this shard, in the order of ``tasks``. A task that raised any exception has
+        ``ok=False`` and its message in ``error`` (also written, with the traceback and the file the exception
+        names, to its failure file), so has a task whose worker process died more than ``execution.retries``
+        times (type ``WorkerLost``); a success removes an old failure file. ``KeyboardInterrupt`` propagates.
     """
     execution = execution or ExecutionConfig()
     tasks = list(tasks)

@@ -36,8 +36,18 @@ def _work(out: str, task: SegmentTask) -> dict:
     return {"segment": task.segment, "pid": os.getpid()}
 
 
-def _bug(task: SegmentTask) -> dict:
-    raise ZeroDivisionError("a bug, not a data gap")
+def _bug_in(segment: str, task: SegmentTask) -> dict:
+    """A task that fails, for one segment, with an exception that is not the package's own."""
+    if task.segment == segment:
+        try:
+            1 / 0
+        except ZeroDivisionError as exc:
+            raise FileNotFoundError(2, "No such file or directory", f"/nowhere/{segment}.parquet") from exc
+    return {"segment": task.segment}
+
+
+def _interrupt(task: SegmentTask) -> dict:
+    raise KeyboardInterrupt
 
 
 def _run(tmp_path: Path, **execution) -> list:
@@ -63,9 +73,22 @@ def test_results_in_task_order_and_failures_recorded(tmp_path, workers):
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_a_bug_propagates(tmp_path, workers):
-    with pytest.raises(ZeroDivisionError):
-        run_segments("test", tmp_path, TASKS[:2], _bug, ExecutionConfig(workers=workers))
+def test_any_exception_is_the_segments_failure(tmp_path, workers, capsys):
+    """Not only the package's errors: an unexpected exception fails its segment, recorded with its traceback and
+    the file it names, on stderr; the other segments complete."""
+    results = run_segments("test", tmp_path, TASKS[:3], functools.partial(_bug_in, "seg_1"),
+                           ExecutionConfig(workers=workers))  # fmt: skip
+    assert [r.ok for r in results] == [True, False, True]
+    record = read_json(failure_path(tmp_path, TASKS[1]))
+    assert record["type"] == "FileNotFoundError" and record["file"] == "/nowhere/seg_1.parquet"
+    assert "Traceback" in record["traceback"] and "_bug_in" in record["traceback"]
+    captured = capsys.readouterr()
+    assert "training/seg_1 failed" in captured.err and "failed" not in captured.out
+
+
+def test_keyboard_interrupt_propagates(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        run_segments("test", tmp_path, TASKS[:2], _interrupt, ExecutionConfig(workers=1))
 
 
 def test_a_dead_worker_is_retried_then_recorded(tmp_path):

@@ -36,7 +36,6 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm.auto import tqdm
 
 from rp2build.config import BuildSamplesConfig, config_as_dict
 from rp2build.errors import InputError, Rp2Error, StageError
@@ -48,6 +47,7 @@ from rp2build.geometry.projection import project_sparse
 from rp2build.io.atomic import is_done, mark_done, read_json, read_marker, reset_unit, write_bytes, write_json
 from rp2build.io.npz import npz_bytes
 from rp2build.io.samples import ShardWriter, encode_image, table_rows
+from rp2build.progress import tqdm
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
 from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES

@@ -32,7 +32,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
-from tqdm.auto import tqdm
 
 from rp2build.config import ExtractConfig, config_as_dict
 from rp2build.errors import ConfigError, StageError
@@ -40,6 +39,7 @@ from rp2build.geometry.camera import Intrinsics, normalize_pixels, project_disto
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
 from rp2build.io.atomic import atomic_path, is_done, mark_done, read_marker, reset_unit, write_json
 from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs
+from rp2build.progress import tqdm
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures
 from rp2build.sources import waymo_schema as ws

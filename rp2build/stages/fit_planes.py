@@ -35,12 +35,12 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm.auto import tqdm
 
 from rp2build.config import FitPlanesConfig, config_as_dict
 from rp2build.errors import InputError, ShapeError, StageError
 from rp2build.geometry.plane import Plane, fit_plane_least_squares, plane_tilt_rad
 from rp2build.io.atomic import MARKER, atomic_path, is_done, mark_done, read_json, read_marker, reset_unit, write_json
+from rp2build.progress import tqdm
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.sources.waymo_schema import SPLITS
 

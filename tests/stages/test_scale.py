@@ -21,9 +21,10 @@ import pytest
 
 from rp2build.config import ExecutionConfig, MakeSplitsConfig, config_as_dict
 from rp2build.io.atomic import is_done, read_json
-from rp2build.runner import FAULT_ENV, FAULT_ONCE_ENV, FAULT_WHEN_ENV, shard_record_path
+from rp2build.runner import shard_record_path
 from rp2build.stages import make_splits
 from rp2build.stages import pipeline as pipeline_stage
+from tests.faults import fault_env
 
 PIPELINE = """
 [sampling]
@@ -88,8 +89,8 @@ def test_two_workers_survive_a_killed_worker_with_identical_output(synth_root, t
     one in-process worker."""
     out, once = tmp_path / "out", tmp_path / "killed_once"
     segment = _second_segment(synth_root)
-    env = {FAULT_ENV: f"extract:{segment}", FAULT_ONCE_ENV: str(once),
-           FAULT_WHEN_ENV: str(out / "extract" / "validation" / segment / ".lidar.spill.parquet")}  # fmt: skip
+    env = fault_env(f"extract:{segment}", once=once,
+                    when=out / "extract" / "validation" / segment / ".lidar.spill.parquet")
     result = _cli(synth_root, out, toml, "--workers", "2", "--retries", "1", "--max-tasks-per-child", "1", env=env)
     assert result.returncode == 0, result.stderr[-2000:]
     assert once.exists()  # the fault fired
@@ -104,7 +105,7 @@ def test_a_run_killed_mid_segment_resumes_with_identical_output(synth_root, toml
     segment = _second_segment(synth_root)
     unit = out / "build_samples" / "validation" / segment
     killed = _cli(synth_root, out, toml, "--workers", "1",
-                  env={FAULT_ENV: f"build_samples:{segment}", FAULT_WHEN_ENV: str(unit)})  # fmt: skip
+                  env=fault_env(f"build_samples:{segment}", when=unit))
     assert killed.returncode == -signal.SIGKILL
     assert unit.is_dir() and not is_done(unit)  # killed mid-segment: started, no marker
     assert not (out / "dataset.json").exists()
