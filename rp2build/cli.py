@@ -159,6 +159,7 @@ def _build_parser(name: str, cmd: Command) -> tuple[argparse.ArgumentParser, typ
         help_text = f.metadata.get("help", "")
         if f.default is not dataclasses.MISSING:
             help_text += f" (default: {f.default!r})"
+        help_text = help_text.replace("%", "%%")  # argparse formats help with %: "grade, %" is text
         kwargs = _argparse_kwargs(tp)
         if leaf in cmd.positional:
             parser.add_argument(leaf, help=help_text, **{k: v for k, v in kwargs.items() if k != "action"})
@@ -221,30 +222,90 @@ def _top_parser() -> argparse.ArgumentParser:
         epilog="Run 'rp2build COMMAND --help' for the options of a command.",
     )
     parser.add_argument("--version", action="version", version=f"rp2build {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error (also after a command)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, cmd in COMMANDS.items():
         sub.add_parser(name, help=cmd.help, add_help=False)
     return parser
 
 
+#: Commands that write a build's output folder (``--out``): one at a time per folder (``rp2build.io.lock``).
+WRITERS = frozenset({"extract", "fit-planes", "build-samples", "make-splits", "run"})
+#: ``--debug`` (anywhere on the command line) or this environment variable: show tracebacks.
+DEBUG_ENV = "RP2BUILD_DEBUG"
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into an exception so that pools, locks and temporary files are cleaned up on the way out."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
+def environment_error(exc: OSError) -> str:
+    """One line for an error of the environment (read-only or full disk, permissions, a folder for a file ...):
+    the path and the reason."""
+    paths = [p for p in (exc.filename, exc.filename2) if p is not None]
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    where = " -> ".join(str(p) for p in paths)
+    return f"{where}: {reason.lower()}" if where else reason.lower()
+
+
+def _run_command(name: str, config: Any) -> Any:
+    run = _load(COMMANDS[name].run)
+    if name not in WRITERS:
+        return run(config)
+    from rp2build.io.lock import output_lock
+
+    with output_lock(config.out):
+        return run(config)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit status."""
+    """Entry point of the console script; returns the exit status.
+
+    Errors are one line on stderr and a non-zero exit: the package's own (1), the environment's (``OSError``: 1,
+    naming the path and the reason), an interrupt (130; SIGTERM 143); ``--debug`` adds the traceback.
+    """
+    import os
+    import signal
+    import traceback
+
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or bool(os.environ.get(DEBUG_ENV))
+    argv = [a for a in argv if a != "--debug"]
     if not argv or argv[0] not in COMMANDS:
         parser = _top_parser()
         parser.parse_args(argv)  # --help, --version, or an error for an unknown command
         parser.print_help()
         return 2
     name, rest = argv[0], argv[1:]
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         config = config_from_argv(name, rest)
-        result = _load(COMMANDS[name].run)(config)
+        result = _run_command(name, config)
     except Rp2Error as exc:
+        if debug:
+            traceback.print_exc()
         print(f"rp2build {name}: error: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"rp2build {name}: error: {environment_error(exc)}", file=sys.stderr)
+        return 1
+    except Terminated:
+        print(f"rp2build {name}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f"rp2build {name}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, previous)
     return int(result) if isinstance(result, int) and not isinstance(result, bool) else 0
 
 

@@ -276,6 +276,12 @@ def _toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError as exc:
         raise ConfigError(f"config file {path}: not found") from exc
+    except IsADirectoryError as exc:
+        raise ConfigError(f"config file {path}: is a folder, not a TOML file") from exc
+    except PermissionError as exc:
+        raise ConfigError(f"config file {path}: permission denied") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {path}: not UTF-8 text (byte {exc.start}), not a TOML file") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path}: {exc}") from exc
 

@@ -40,8 +40,8 @@ def _bug_in(segment: str, task: SegmentTask) -> dict:
     """A task that fails, for one segment, with an exception that is not the package's own."""
     if task.segment == segment:
         try:
-            1 / 0
-        except ZeroDivisionError as exc:
+            int("not a number")
+        except ValueError as exc:
             raise FileNotFoundError(2, "No such file or directory", f"/nowhere/{segment}.parquet") from exc
     return {"segment": task.segment}
 

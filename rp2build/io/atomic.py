@@ -44,17 +44,35 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+    """Write ``data`` to ``path`` atomically.
+
+    Raises:
+        OSError: the write failed (read-only or full filesystem, permissions); it names ``path`` (or the
+            folder that could not be made), not the temporary file.
+    """
+    try:
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+    except OSError as exc:
+        if exc.filename is None or str(exc.filename) != str(_tmp_name(Path(path))):
+            raise
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` as sorted, indented JSON atomically (deterministic bytes for equal content)."""
-    write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
+    """Write ``obj`` as sorted, indented JSON atomically (deterministic bytes for equal content).
+
+    A file that already holds exactly these bytes is left alone (a rerun over a complete output, even a
+    read-only one, does not rewrite its configs).
+    """
+    data = (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
+    with contextlib.suppress(OSError):
+        if Path(path).read_bytes() == data:
+            return
+    write_bytes(path, data)
 
 
 def read_json(path: str | Path) -> Any:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import functools
 import math
 import shutil
+import sys
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -48,7 +49,7 @@ from rp2build.io.atomic import is_done, mark_done, read_json, read_marker, reset
 from rp2build.io.npz import npz_bytes
 from rp2build.io.samples import ShardWriter, encode_image, table_rows
 from rp2build.progress import tqdm
-from rp2build.runner import SegmentTask, run_segments
+from rp2build.runner import SegmentTask, failure_path, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
 from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES
 
@@ -831,6 +832,24 @@ def _build_segment(config: BuildSamplesConfig, task: SegmentTask) -> dict[str, A
     return info
 
 
+def _upstream_done(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> list[SegmentTask]:
+    """The tasks whose extract (and, with LiDAR planes, fit-planes) unit completed; the others failed there and
+    are counted there, once: an old failure record of this stage for them is removed."""
+    out = Path(config.out)
+    upstream = ("extract", "fit_planes") if config.plane == "lidar" else ("extract",)
+    kept = []
+    for task in tasks:
+        if all(is_done(out / stage / task.split / task.segment) for stage in upstream):
+            kept.append(task)
+            continue
+        tqdm.write(f"rp2build build-samples: {task.split}/{task.segment}: an earlier stage did not complete it; "
+                   "skipped", file=sys.stderr)  # fmt: skip
+        stale = failure_path(stage_dir(config.out), task)
+        if stale.exists():
+            stale.unlink()
+    return kept
+
+
 def tasks_of(config: BuildSamplesConfig) -> list[SegmentTask]:
     """One task per extracted segment folder (``OUT/extract/<split>/<segment>/``), sorted by split and name.
 
@@ -845,6 +864,7 @@ def tasks_of(config: BuildSamplesConfig) -> list[SegmentTask]:
         for seg_dir in sorted(p for p in split_dir.iterdir() if p.is_dir() and not p.name.startswith(("_", "."))):
             if not config.segments or seg_dir.name in config.segments:
                 tasks.append(SegmentTask(split_dir.name, seg_dir.name))
+    tasks = _upstream_done(config, tasks)
     if config.segments:
         missing = sorted(set(config.segments) - {t.segment for t in tasks})
         if missing:
@@ -874,5 +894,6 @@ def run(config: BuildSamplesConfig) -> int:
     rows = sum(int(r.info.get("rows", 0)) for r in results if r.ok)
     tqdm.write(f"rp2build build-samples: {rows} samples from {len(results) - len(failed)} segment(s)")
     if failed:
-        tqdm.write(f"rp2build build-samples: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})")
+        tqdm.write(f"rp2build build-samples: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})",
+                   file=sys.stderr)  # fmt: skip
     return 1 if failed else 0

@@ -22,6 +22,7 @@ import contextlib
 import functools
 import heapq
 import statistics
+import sys
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -682,6 +683,7 @@ def run(config: ExtractConfig) -> int:
     results = run_segments(STAGE, out, tasks, functools.partial(_extract_segment, dataset, config), config.execution)
     failed = [r for r in results if not r.ok]
     if failed:
-        tqdm.write(f"rp2build extract: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})")
+        tqdm.write(f"rp2build extract: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})",
+                   file=sys.stderr)  # fmt: skip
     return 1 if failed else 0
 

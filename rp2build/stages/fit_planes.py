@@ -27,6 +27,7 @@ import functools
 import hashlib
 import itertools
 import json
+import sys
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +42,7 @@ from rp2build.errors import InputError, ShapeError, StageError
 from rp2build.geometry.plane import Plane, fit_plane_least_squares, plane_tilt_rad
 from rp2build.io.atomic import MARKER, atomic_path, is_done, mark_done, read_json, read_marker, reset_unit, write_json
 from rp2build.progress import tqdm
-from rp2build.runner import SegmentTask, run_segments
+from rp2build.runner import SegmentTask, failure_path, run_segments
 from rp2build.sources.waymo_schema import SPLITS
 
 STAGE = "fit_planes"
@@ -536,8 +537,12 @@ def tasks_of(out: str | Path, segments: Sequence[str] = ()) -> list[SegmentTask]
             if d.is_dir() and not d.name.startswith("."):
                 if is_done(d):
                     tasks.append(SegmentTask(split, d.name))
-                else:
-                    tqdm.write(f"rp2build fit-planes: {split}/{d.name}: extract did not complete; skipped")
+                else:  # failed in extract and counted there, once: no old failure of this stage stays
+                    tqdm.write(f"rp2build fit-planes: {split}/{d.name}: extract did not complete; skipped",
+                               file=sys.stderr)  # fmt: skip
+                    stale = failure_path(Path(out) / STAGE, SegmentTask(split, d.name))
+                    if stale.exists():
+                        stale.unlink()
     if segments:
         missing = sorted(set(segments) - {t.segment for t in tasks})
         if missing:
@@ -562,7 +567,8 @@ def run(config: FitPlanesConfig) -> int:
     tqdm.write(f"rp2build fit-planes: {fitted} of {total} frame(s) fitted in {len(ok)} segment(s); "
                f"failures {json.dumps(_sum_counts(i.get('failed', {}) for i in ok), sort_keys=True)}")  # fmt: skip
     if failed:
-        tqdm.write(f"rp2build fit-planes: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})")
+        tqdm.write(f"rp2build fit-planes: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})",
+                   file=sys.stderr)  # fmt: skip
     return 1 if failed else 0
 
 

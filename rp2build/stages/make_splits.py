@@ -44,12 +44,15 @@ def _markers(out: Path, stage: str) -> dict[tuple[str, str], dict[str, Any]]:
 
 
 def _failures(out: Path) -> list[dict[str, Any]]:
-    failed = []
+    """One record per failed segment, under the first stage where it failed, with the file that caused it."""
+    failed: dict[tuple[str, str], dict[str, Any]] = {}
     for stage in STAGES:
         for f in sorted((out / stage / "_failed").glob("*.json")):
             rec = read_json(f)
-            failed.append({k: rec.get(k) for k in ("stage", "split", "segment", "error", "type")})
-    return failed
+            key = (rec.get("split"), rec.get("segment"))
+            if key not in failed:
+                failed[key] = {k: rec.get(k) for k in ("stage", "split", "segment", "error", "type", "file")}
+    return list(failed.values())
 
 
 def _count_skips(markers: dict[tuple[str, str], dict[str, Any]], into: Counter, per_segment: dict) -> None:
