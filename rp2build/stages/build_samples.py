@@ -51,6 +51,7 @@ from rp2build.io.samples import ShardWriter, encode_image, table_rows
 from rp2build.progress import tqdm
 from rp2build.runner import SegmentTask, failure_path, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
+from rp2build.sources.jpeg import decode_checked
 from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES
 
 STAGE = "build_samples"
@@ -270,10 +271,10 @@ def _camera_setup(camera: int, cal: dict[str, Any], config: BuildSamplesConfig) 
 
 def _process_image(jpeg: bytes, cam: _CameraSetup, config: BuildSamplesConfig, where: str) -> np.ndarray:
     """Decode, then undistort + crop + resize in one remap (area filter: remap, then resize): the stored
-    (H, W, 3) uint8 BGR image."""
-    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    (H, W, 3) uint8 BGR image. Raises :class:`BadFrame` when the JPEG is damaged (``decode_checked``)."""
+    img, problem = decode_checked(jpeg)
     if img is None:
-        raise InputError(f"{where}: cannot decode the JPEG ({len(jpeg)} bytes)")
+        raise BadFrame(problem)
     if img.shape[:2] != (cam.raw.height_px, cam.raw.width_px):
         raise InputError(
             f"{where}: image is {img.shape[1]}x{img.shape[0]}, calibration says {cam.raw.width_px}x{cam.raw.height_px}"
@@ -563,6 +564,18 @@ class _Skip(Exception):
         self.reason = reason
 
 
+#: Skip reason of a pair whose target or source image is damaged (``rp2build.sources.jpeg``).
+BAD_FRAME = "bad_frame"
+
+
+class BadFrame(Exception):
+    """An image whose JPEG is damaged (``reason``: what is wrong); costs the pairs that use it, not the segment."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
 def _world_plane(config: BuildSamplesConfig, planes: dict[int, dict[str, Any]], target_us: int,
                  pose_t: _Pose) -> tuple[Plane, str, int, float]:
     """(plane in world, plane_source, inliers, rmse) of the target frame."""
@@ -606,6 +619,7 @@ class _SegmentBuilder:
         self.poses = _read_poses(self.ext / "poses.parquet", task.segment)
         self.spacing = LidarSpacing.from_calibration((self.info.get("lidars") or {}).get("1"), config.lidar_columns)
         self.cameras: dict[int, _CameraSetup] = {}
+        self.bad_frames: dict[tuple[int, int], dict[str, Any]] = {}  # damaged images, reported once each
         self.pairs = sorted((int(t), int(c), int(s)) for c, t, s in self.info["plan"]["pairs"])
 
     def camera(self, cam: int) -> _CameraSetup:
@@ -678,6 +692,7 @@ class _SegmentBuilder:
             "lidar_points_projected": int(stats["projected"]),
             "lidar_points_hidden": int(stats["hidden"]),
             "npz": int(stats["npz"]),
+            "bad_frames": [self.bad_frames[k] for k in sorted(self.bad_frames)],
         }
         tqdm.write(
             f"rp2build build-samples: {task.split}/{task.segment}: {writer.rows} samples of {len(self.pairs)} pairs"
@@ -686,14 +701,32 @@ class _SegmentBuilder:
         return info
 
     def _image(self, key: tuple[int, int], images: _SortedRows, processed: dict, cam: _CameraSetup) -> _FrameImage:
+        if key in self.bad_frames:
+            raise _Skip(BAD_FRAME)
         if key not in processed:
             row = images.get(key)
             if row is None:
                 raise InputError(f"images.parquet has no image of frame {key[0]} camera {key[1]}",
                                  segment=self.task.segment, path=str(images.path))
-            image = _process_image(row["jpeg"], cam, self.config, f"frame {key[0]} camera {key[1]}")
+            try:
+                image = _process_image(row["jpeg"], cam, self.config, f"frame {key[0]} camera {key[1]}")
+            except BadFrame as bad:
+                self.bad_frames[key] = self._report_bad_frame(key, bad.reason)
+                raise _Skip(BAD_FRAME) from None
             processed[key] = _FrameImage(image, self.config)
         return processed[key]
+
+    def _report_bad_frame(self, key: tuple[int, int], problem: str) -> dict[str, Any]:
+        """A damaged image: named on stderr (file, segment, camera, timestamp); its pairs are skipped."""
+        source = (self.info.get("input") or {}).get("camera_image") or str(self.ext / "images.parquet")
+        if isinstance(source, dict):  # an input record with its fingerprint
+            source = source.get("path") or str(self.ext / "images.parquet")
+        record = {"timestamp_us": key[0], "camera": CAMERA_NAMES.get(key[1], str(key[1])), "file": source,
+                  "problem": problem}  # fmt: skip
+        tqdm.write(f"rp2build build-samples: warning: bad frame: file {source}, segment {self.task.segment}, "
+                   f"camera {record['camera']}, timestamp {key[0]} us: {problem}; its pairs are skipped",
+                   file=sys.stderr)  # fmt: skip
+        return record
 
     def build_pair(
         self, t: int, cam_id: int, s: int, images: _SortedRows, lidar: _SortedRows, processed: dict, stats: Counter
