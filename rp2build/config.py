@@ -31,6 +31,24 @@ def _req(help: str) -> Any:  # noqa: A002
     return field(metadata={"help": help})
 
 
+def _require(ok: bool, where: str, key: str, allowed: str, value: Any) -> None:
+    """Raise ``ConfigError`` naming the key and the allowed range unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"[{where}].{key}: must be {allowed}, got {value!r}")
+
+
+def _positive(where: str, config: Any, *keys: str) -> None:
+    for key in keys:
+        value = getattr(config, key)
+        _require(value > 0, where, key, "> 0", value)
+
+
+def _non_negative(where: str, config: Any, *keys: str) -> None:
+    for key in keys:
+        value = getattr(config, key)
+        _require(value >= 0, where, key, ">= 0", value)
+
+
 @dataclass(frozen=True)
 class SamplingConfig:
     """Which (target, source) pairs become samples. Shared by ``extract`` (what to keep) and ``build_samples``.
@@ -44,6 +62,13 @@ class SamplingConfig:
     pairs_validation: int = _f(7, "pairs per segment of the validation split (and testing); 0 keeps every pair")
     min_baseline_m: float = _f(0.2, "skip pairs whose camera centres are closer than this (metres)")
     cameras: tuple[int, ...] = _f((1,), "Waymo CameraName ids (FRONT=1 ... SIDE_RIGHT=5); each its own samples")
+
+    def __post_init__(self) -> None:
+        w = "sampling"
+        _require(self.source_offset != 0, w, "source_offset", "a non-zero integer", self.source_offset)
+        _non_negative(w, self, "pairs_training", "pairs_validation", "min_baseline_m")
+        _require(len(self.cameras) > 0 and all(1 <= c <= 5 for c in self.cameras), w, "cameras",
+                 "one or more of 1..5 (FRONT .. SIDE_RIGHT)", self.cameras)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -112,6 +137,10 @@ class McapConfig:
         "(recordings in <input>/<split>/ take their folder's split)",
     )
 
+    def __post_init__(self) -> None:
+        _non_negative("mcap", self, "max_cloud_offset_s", "max_camera_offset_s", "max_ground_offset_m")
+        _positive("mcap", self, "max_pose_gap_s")
+
 
 @dataclass(frozen=True)
 class ExecutionConfig:
@@ -172,6 +201,11 @@ class ExtractConfig:
     )
     mcap: McapConfig = field(default_factory=McapConfig, metadata={"help": "MCAP input: topics and frames"})
 
+    def __post_init__(self) -> None:
+        _non_negative("extract", self, "visibility_margin_px")
+        _require(len(self.lasers) > 0 and all(1 <= x <= 5 for x in self.lasers), "extract", "lasers",
+                 "one or more of 1..5 (TOP .. REAR)", self.lasers)  # fmt: skip
+
 
 @dataclass(frozen=True)
 class FitPlanesConfig:
@@ -198,6 +232,17 @@ class FitPlanesConfig:
         default_factory=ExecutionConfig, metadata={"help": "where the segments run", "runtime": True}
     )
 
+    def __post_init__(self) -> None:
+        w = "fit_planes"
+        _require(0 <= self.ahead_m[0] < self.ahead_m[1], w, "ahead_m", "[min, max] with 0 <= min < max (metres)",
+                 self.ahead_m)  # fmt: skip
+        _positive(w, self, "lateral_m", "ransac_distance_m", "ransac_iterations", "prior_band_m",
+                  "prior_ransac_distance_m", "max_height_error_m")  # fmt: skip
+        _non_negative(w, self, "prior_refits")
+        _require(self.max_points >= 3, w, "max_points", ">= 3", self.max_points)
+        _require(self.min_inliers >= 3, w, "min_inliers", ">= 3", self.min_inliers)
+        _require(0 < self.max_tilt_deg < 90, w, "max_tilt_deg", "in (0, 90) degrees", self.max_tilt_deg)
+
 
 @dataclass(frozen=True)
 class SceneRulesConfig:
@@ -210,6 +255,9 @@ class SceneRulesConfig:
     highway_min_speed_mps: float = _f(15.0, "'highway' when the segment's median speed is at least this")
     city_locations: tuple[str, ...] = _f(("location_sf",), "locations that make a segment 'city'")
     city_min_pedestrians: float = _f(5.0, "'city' when the stats show on average this many pedestrians a frame")
+
+    def __post_init__(self) -> None:
+        _non_negative("scenes", self, "highway_min_speed_mps", "city_min_pedestrians")
 
 
 @dataclass(frozen=True)
@@ -245,6 +293,30 @@ class BuildSamplesConfig:
         default_factory=ExecutionConfig, metadata={"help": "where the segments run", "runtime": True}
     )
 
+    def __post_init__(self) -> None:
+        """Ranges that do not depend on the images (the crop against each camera's size: ``check_crop``)."""
+        w = "build_samples"
+        x0, y0, cw, ch = self.crop
+        _require(x0 >= 0 and y0 >= 0 and cw > 0 and ch > 0, w, "crop",
+                 "[x0, y0, width, height] with x0, y0 >= 0 and width, height > 0 (pixels)", self.crop)  # fmt: skip
+        _require(min(self.resize) > 0, w, "resize", "[width, height] > 0 (pixels)", self.resize)
+        _require(self.visibility_window_px >= 1 and self.visibility_window_px % 2 == 1, w, "visibility_window_px",
+                 "an odd integer >= 1", self.visibility_window_px)  # fmt: skip
+        _positive(w, self, "row_group_mb", "visibility_footprint", "visibility_edge_footprint",
+                  "visibility_object_height_m", "lidar_columns")  # fmt: skip
+        _non_negative(w, self, "visibility_margin", "visibility_max_half_px")
+        _require(0 <= self.png_compression <= 9, w, "png_compression", "in 0..9", self.png_compression)
+        _require(1 <= self.jpeg_quality <= 100, w, "jpeg_quality", "in 1..100", self.jpeg_quality)
+
+    def check_crop(self, width_px: int, height_px: int, where: str) -> None:
+        """The crop must lie inside the (undistorted) image of ``width_px`` x ``height_px`` pixels."""
+        x0, y0, cw, ch = self.crop
+        if x0 + cw > width_px or y0 + ch > height_px:
+            raise ConfigError(
+                f"[build_samples].crop: must lie inside the {width_px}x{height_px} image of {where} "
+                f"(x0 + width <= {width_px}, y0 + height <= {height_px}), got {list(self.crop)}"
+            )
+
 
 @dataclass(frozen=True)
 class MakeSplitsConfig:
@@ -268,6 +340,10 @@ class VerifyConfig:
     image_tol: float = _f(0.01, "stored warped image against the source warped by the stored H: mean |diff| (0..1)")
     check_images: bool = _f(True, "decode the images: sizes, and the warped image against the stored H")
     max_failures: int = _f(20, "print at most this many failures (all are counted)")
+
+    def __post_init__(self) -> None:
+        _positive("verify", self, "homography_tol_px", "gamma_rel_tol", "plane_tol", "flow_tol_px", "image_tol")
+        _non_negative("verify", self, "min_warp_gain", "warp_sample_tol", "max_failures")
 
 
 def _toml(path: str | Path) -> dict[str, Any]:

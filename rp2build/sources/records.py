@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rp2build.errors import ShapeError
+
 #: Waymo CameraName enumeration.
 CAMERA_NAMES: dict[int, str] = {1: "FRONT", 2: "FRONT_LEFT", 3: "FRONT_RIGHT", 4: "SIDE_LEFT", 5: "SIDE_RIGHT"}
 CAMERA_IDS: dict[str, int] = {v: k for k, v in CAMERA_NAMES.items()}
@@ -55,6 +57,19 @@ class CameraCalibration:
     width_px: int
     height_px: int
     rolling_shutter_direction: int = 0
+
+    def __post_init__(self) -> None:
+        """Sense checks of the values as read: positive focal lengths and size, the principal point inside."""
+        name = f"camera {self.camera} calibration"
+        if not (self.width_px > 0 and self.height_px > 0):
+            raise ShapeError(f"{name}: image size must be > 0, got {self.width_px} x {self.height_px}")
+        if not (self.f_u_px > 0 and self.f_v_px > 0):  # also catches NaN
+            raise ShapeError(f"{name}: focal lengths must be > 0 px, got f_u = {self.f_u_px}, f_v = {self.f_v_px}")
+        if not (0 <= self.c_u_px <= self.width_px and 0 <= self.c_v_px <= self.height_px):
+            raise ShapeError(
+                f"{name}: the principal point must lie inside the image (c_u in 0..{self.width_px}, c_v in "
+                f"0..{self.height_px} px), got c_u = {self.c_u_px}, c_v = {self.c_v_px}"
+            )
 
 
 @dataclass(frozen=True)

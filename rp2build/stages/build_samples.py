@@ -865,6 +865,22 @@ def _build_segment(config: BuildSamplesConfig, task: SegmentTask) -> dict[str, A
     return info
 
 
+def check_crops(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> None:
+    """The crop against the image size of every planned camera of every task, before any work: one error.
+
+    Raises:
+        ConfigError: the crop reaches outside some camera's image (names the camera and the segment).
+    """
+    for task in tasks:
+        info = read_json(Path(config.out) / "extract" / task.split / task.segment / "segment.json")
+        cameras = info.get("cameras") or {}
+        for cam in sorted({int(c) for c, _t, _s in info["plan"]["pairs"]}):
+            cal = cameras.get(str(cam))
+            if cal is not None:
+                where = f"camera {CAMERA_NAMES.get(cam, cam)} of segment {task.segment}"
+                config.check_crop(int(cal["width_px"]), int(cal["height_px"]), where)
+
+
 def _upstream_done(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> list[SegmentTask]:
     """The tasks whose extract (and, with LiDAR planes, fit-planes) unit completed; the others failed there and
     are counted there, once: an old failure record of this stage for them is removed."""
@@ -920,6 +936,7 @@ def run(config: BuildSamplesConfig) -> int:
     tasks = tasks_of(config)
     if not tasks:
         raise StageError(f"{Path(config.out) / 'extract'}: no extracted segment found")
+    check_crops(config, tasks)
     out = stage_dir(config.out)
     write_json(out / "_CONFIG.json", config_as_dict(config))
     results = run_segments(STAGE, out, tasks, functools.partial(_build_segment, config), config.execution)
