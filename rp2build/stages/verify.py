@@ -24,6 +24,7 @@ Shards are streamed one row group at a time. Prints a short report; returns 1 on
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections import defaultdict
@@ -402,6 +403,39 @@ def check_stages(out: Path, report: Report, index: _Index) -> None:
         report.fail(failed.relative_to(out).as_posix(), "stage", message)
 
 
+def check_layout(out: Path, report: Report) -> None:
+    """What the layout promises is there: ``dataset.json``, every manifest it (or a split of ``samples/``) calls
+    for, and every shard a manifest or ``dataset.json`` names."""
+    dataset_path = out / "dataset.json"
+    promised: set[str] = set()
+    dataset: dict[str, Any] = {}
+    if not dataset_path.is_file():
+        report.fail("dataset.json", "layout", "not found (run 'rp2build make-splits')")
+    else:
+        try:
+            dataset = read_json(dataset_path)
+            promised |= set(dataset.get("manifests") or {})
+        except (OSError, ValueError) as exc:
+            report.fail("dataset.json", "layout", f"unreadable: {exc}")
+    for split, base in MANIFEST_OF_SPLIT.items():
+        if (out / "samples" / split).is_dir():
+            promised |= {base, *(f"{base}_{scene}" for scene in SCENES)}
+    if promised and not (out / "splits").is_dir():
+        report.fail("splits", "layout", f"folder not found; {len(promised)} manifest(s) expected")
+    else:
+        for name in sorted(promised):
+            if not (out / "splits" / f"{name}.jsonl").is_file():
+                report.fail(f"splits/{name}.jsonl", "layout", "manifest not found")
+    shards: set[str] = set()
+    for f in sorted((out / "splits").glob("*.jsonl")) if (out / "splits").is_dir() else []:
+        for line in f.read_text(encoding="utf-8").splitlines():
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                shards.add(str(json.loads(line)["shard"]))
+    for shard in sorted(shards):
+        if not (out / shard).is_file():
+            report.fail(shard, "layout", "shard named by the manifests not found")
+
+
 def verify(config: VerifyConfig) -> Report:
     """Run every check on ``config.out``; the report holds the failures (none: the dataset is sound).
 
@@ -425,6 +459,7 @@ def verify(config: VerifyConfig) -> Report:
                                            f"< {config.min_warp_gain:g}: the warp does not align the road")
     else:
         report.fail("dataset", "identity", "no sample in any shard")
+    check_layout(out, report)
     check_manifests(out, report, index)
     check_stages(out, report, index)
     return report
