@@ -243,11 +243,15 @@ def _on_sigterm(signum: int, frame: Any) -> None:
     raise Terminated
 
 
-def environment_error(exc: OSError) -> str:
+def environment_error(exc: OSError, folder: str | None = None) -> str:
     """One line for an error of the environment (read-only or full disk, permissions, a folder for a file ...):
-    the path and the reason."""
-    paths = [p for p in (exc.filename, exc.filename2) if p is not None]
+    the path (``folder``, the command's output, when the error names none) and the reason."""
+    import os
+
+    paths = [p for p in (exc.filename, exc.filename2) if p is not None] or ([folder] if folder else [])
     reason = exc.strerror or str(exc) or type(exc).__name__
+    if isinstance(exc, FileExistsError) and paths and not os.path.isdir(paths[0]):
+        reason = "exists and is not a folder"
     where = " -> ".join(str(p) for p in paths)
     return f"{where}: {reason.lower()}" if where else reason.lower()
 
@@ -284,6 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = signal.getsignal(signal.SIGTERM)
     if previous is signal.SIG_DFL:
         signal.signal(signal.SIGTERM, _on_sigterm)
+    config = None
     try:
         config = config_from_argv(name, rest)
         result = _run_command(name, config)
@@ -295,7 +300,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         if debug:
             traceback.print_exc()
-        print(f"rp2build {name}: error: {environment_error(exc)}", file=sys.stderr)
+        print(f"rp2build {name}: error: {environment_error(exc, getattr(config, 'out', None))}", file=sys.stderr)
         return 1
     except Terminated:
         print(f"rp2build {name}: terminated", file=sys.stderr)

@@ -22,6 +22,7 @@ depends on where it ran: the output of any worker count, executor or sharding is
 from __future__ import annotations
 
 import contextlib
+import errno
 import multiprocessing as mp
 import os
 import queue as queue_module
@@ -45,6 +46,8 @@ from rp2build.errors import Rp2Error, StageError
 from rp2build.io.atomic import write_json
 from rp2build.progress import tqdm
 
+#: Errors of the output's filesystem (full, read-only, over quota): they stop the run instead of failing a segment.
+OUTPUT_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT})
 #: Failure type recorded for a segment whose worker process died more often than ``retries`` allows.
 WORKER_LOST = "WorkerLost"
 _POLL_S = 0.2
@@ -116,10 +119,16 @@ def _culprit(exc: BaseException) -> str | None:
 def _run_task(fn: Callable[[SegmentTask], dict[str, Any]], stage: str, task: SegmentTask) -> _Outcome:
     """Run one task; any exception is that segment's failure, with its traceback (the others go on).
 
-    ``KeyboardInterrupt`` and ``SystemExit`` are not failures of a segment and propagate.
+    ``KeyboardInterrupt``, ``SystemExit`` and an ``OSError`` of :data:`OUTPUT_ERRNOS` (a full or read-only
+    output) are not failures of a segment and propagate: the run stops with one line.
     """
     try:
         info = fn(task)
+    except OSError as exc:
+        if exc.errno in OUTPUT_ERRNOS:
+            raise  # the output's filesystem, not this segment: every segment would fail the same way
+        return _Outcome(False, {}, f"{type(exc).__name__}: {exc}", type(exc).__name__, traceback.format_exc(),
+                        _culprit(exc))  # fmt: skip
     except Exception as exc:
         message = str(exc) if isinstance(exc, Rp2Error) else f"{type(exc).__name__}: {exc}"
         return _Outcome(False, {}, message, type(exc).__name__, traceback.format_exc(), _culprit(exc))
@@ -469,7 +478,8 @@ def run_segments(
         One result per task of this shard, in the order of ``tasks``. A task that raised any exception has
         ``ok=False`` and its message in ``error`` (also written, with the traceback and the file the exception
         names, to its failure file), so has a task whose worker process died more than ``execution.retries``
-        times (type ``WorkerLost``); a success removes an old failure file. ``KeyboardInterrupt`` propagates.
+        times (type ``WorkerLost``); a success removes an old failure file. ``KeyboardInterrupt`` and the errors
+        of a full or read-only output (:data:`OUTPUT_ERRNOS`) propagate.
     """
     execution = execution or ExecutionConfig()
     tasks = list(tasks)

@@ -44,12 +44,16 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically.
+    """Write ``data`` to ``path`` atomically; a file that already holds exactly these bytes is left alone (a
+    rerun over a complete output, even a read-only one, rewrites none of its configs and manifests).
 
     Raises:
         OSError: the write failed (read-only or full filesystem, permissions); it names ``path`` (or the
             folder that could not be made), not the temporary file.
     """
+    with contextlib.suppress(OSError):
+        if os.stat(path).st_size == len(data) and Path(path).read_bytes() == data:
+            return
     try:
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
@@ -63,16 +67,8 @@ def write_bytes(path: str | Path, data: bytes) -> None:
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` as sorted, indented JSON atomically (deterministic bytes for equal content).
-
-    A file that already holds exactly these bytes is left alone (a rerun over a complete output, even a
-    read-only one, does not rewrite its configs).
-    """
-    data = (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
-    with contextlib.suppress(OSError):
-        if Path(path).read_bytes() == data:
-            return
-    write_bytes(path, data)
+    """Write ``obj`` as sorted, indented JSON atomically (deterministic bytes for equal content)."""
+    write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
 
 
 def read_json(path: str | Path) -> Any:
