@@ -236,11 +236,29 @@ DEBUG_ENV = "RP2BUILD_DEBUG"
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM, turned into an exception so that pools, locks and temporary files are cleaned up on the way out."""
+    """SIGTERM, turned into an exception so that pools, locks and temporary files are cleaned up on the way out
+    (as SIGINT's ``KeyboardInterrupt``), with a deadline (:data:`EXIT_GRACE_S`)."""
 
 
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise Terminated
+#: After SIGTERM or SIGINT, the process exits at the latest this long after the signal, cleaned up or not (an
+#: exception raised inside a lock of the process pool may leave its cleanup waiting forever).
+EXIT_GRACE_S = 5.0
+
+
+def _exit_later(status: int) -> None:
+    import os
+    import time
+
+    time.sleep(EXIT_GRACE_S)
+    os._exit(status)
+
+
+def _on_signal(signum: int, frame: Any) -> None:
+    import signal
+    import threading
+
+    threading.Thread(target=_exit_later, args=(128 + signum,), daemon=True).start()
+    raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
 
 
 def environment_error(exc: OSError, folder: str | None = None) -> str:
@@ -285,9 +303,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     name, rest = argv[0], argv[1:]
-    previous = signal.getsignal(signal.SIGTERM)
-    if previous is signal.SIG_DFL:
-        signal.signal(signal.SIGTERM, _on_sigterm)
+    defaults = {signal.SIGTERM: signal.SIG_DFL, signal.SIGINT: signal.default_int_handler}
+    replaced = {sig: signal.getsignal(sig) for sig, default in defaults.items() if signal.getsignal(sig) is default}
+    for sig in replaced:
+        signal.signal(sig, _on_signal)
     config = None
     try:
         config = config_from_argv(name, rest)
@@ -309,8 +328,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rp2build {name}: interrupted", file=sys.stderr)
         return 130
     finally:
-        if previous is signal.SIG_DFL:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in replaced.items():
+            signal.signal(sig, handler)
     return int(result) if isinstance(result, int) and not isinstance(result, bool) else 0
 
 
