@@ -29,6 +29,9 @@ _RST = range(0xD0, 0xD8)
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 _STANDALONE = {0x01, *_RST}  # TEM and RSTn carry no length
 _STDERR_LOCK = threading.Lock()
+#: A line captured while decoding with one of these words is the decoder's (libjpeg's messages all have one);
+#: any other line (a progress bar another thread drew meanwhile) is passed on to stderr.
+_DECODER_WORDS = ("jpeg", "jfif", "marker", "huffman", "corrupt", "premature", "warning", "sos", "sof", "scan")
 
 
 def structure_problem(data: bytes) -> str | None:
@@ -124,7 +127,7 @@ def decode_checked(data: bytes) -> tuple[np.ndarray | None, str | None]:
         return None, problem
     image, messages = _decode_capturing_stderr(data)
     lines = [line.strip() for line in messages.splitlines() if line.strip()]
-    decoder = [line for line in lines if "JPEG" in line or "jpeg" in line or "Huffman" in line or "marker" in line]
+    decoder = [line for line in lines if any(word in line.lower() for word in _DECODER_WORDS)]
     others = [line for line in lines if line not in decoder]
     if others:  # something else wrote to stderr meanwhile (another thread): pass it on
         print("\n".join(others), file=sys.stderr)

@@ -654,7 +654,7 @@ def tasks_of(dataset: Any, config: ExtractConfig) -> list[SegmentTask]:
     tasks = []
     for split in config.splits:
         if split not in available:
-            tqdm.write(f"rp2build extract: no {split!r} folder in {config.input}; skipped")
+            tqdm.write(f"rp2build extract: no {split!r} folder in {config.input}; skipped", file=sys.stderr)
             continue
         names = dataset.segments(split)
         if config.segments:
