@@ -19,7 +19,14 @@ import pyarrow.parquet as pq
 import pytest
 
 from rp2build import cli
-from rp2build.config import BuildSamplesConfig, ExtractConfig, FitPlanesConfig, SamplingConfig, VerifyConfig
+from rp2build.config import (
+    BuildSamplesConfig,
+    ExtractConfig,
+    FitPlanesConfig,
+    MakeSplitsConfig,
+    SamplingConfig,
+    VerifyConfig,
+)
 from rp2build.errors import ConfigError, InputError
 from rp2build.geometry.frames import invert_rigid
 from rp2build.geometry.parallax import apply_homography
@@ -30,7 +37,7 @@ from rp2build.sources.mcap.ros2_msgs import message_definition
 from rp2build.sources.synthetic import SynthConfig, run
 from rp2build.sources.synthetic.mcap_writer import FOXGLOVE, ROS2, ROS2_BASE_HEIGHT_M, mcap_config, recording_path
 from rp2build.sources.waymo_v2 import WaymoV2Dataset
-from rp2build.stages import build_samples, extract, fit_planes, verify
+from rp2build.stages import build_samples, extract, fit_planes, make_splits, verify
 
 DRIVE = dict(frames=6, width=320, height=214, grade_percent=3.0, cross_slope_percent=1.5, seed=7, progress=False)
 EVERY_PAIR = SamplingConfig(pairs_training=0, pairs_validation=0)
@@ -148,6 +155,7 @@ def builds(drive, tmp_path_factory) -> dict[str, Path]:
         assert extract.run(ExtractConfig(input=str(inp), out=str(out), sampling=EVERY_PAIR, **kw)) == 0
         assert fit_planes.run(FitPlanesConfig(out=str(out))) == 0
         assert build_samples.run(BuildSamplesConfig(out=str(out), crop=CROP, resize=RESIZE)) == 0
+        assert make_splits.run(MakeSplitsConfig(out=str(out))) == 0  # verify needs dataset.json and the manifests
         outs[name] = out
     return outs
 
