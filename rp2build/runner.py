@@ -108,7 +108,9 @@ def shard_tasks(tasks: Sequence[SegmentTask], num_shards: int, shard_index: int)
 
 def _culprit(exc: BaseException) -> str | None:
     """The file an exception names (``InputError.path``, ``OSError.filename``), through its causes."""
-    while exc is not None:
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
         path = getattr(exc, "path", None) or getattr(exc, "filename", None)
         if isinstance(path, str | os.PathLike) and str(path):
             return str(path)
@@ -124,12 +126,9 @@ def _run_task(fn: Callable[[SegmentTask], dict[str, Any]], stage: str, task: Seg
     """
     try:
         info = fn(task)
-    except OSError as exc:
-        if exc.errno in OUTPUT_ERRNOS:
-            raise  # the output's filesystem, not this segment: every segment would fail the same way
-        return _Outcome(False, {}, f"{type(exc).__name__}: {exc}", type(exc).__name__, traceback.format_exc(),
-                        _culprit(exc))  # fmt: skip
     except Exception as exc:
+        if isinstance(exc, OSError) and exc.errno in OUTPUT_ERRNOS:
+            raise  # the output's filesystem, not this segment: every segment would fail the same way
         message = str(exc) if isinstance(exc, Rp2Error) else f"{type(exc).__name__}: {exc}"
         return _Outcome(False, {}, message, type(exc).__name__, traceback.format_exc(), _culprit(exc))
     return _Outcome(True, info)

@@ -882,17 +882,20 @@ def check_crops(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> None:
 
 
 def _upstream_done(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> list[SegmentTask]:
-    """The tasks whose extract (and, with LiDAR planes, fit-planes) unit completed; the others failed there and
-    are counted there, once: an old failure record of this stage for them is removed."""
+    """The tasks less those that failed in an earlier stage (extract, or fit-planes with LiDAR planes): they are
+    counted there, once, and an old failure record of this stage for them is removed. A segment an earlier stage
+    left unfinished without a failure record stays: this stage fails it, saying so."""
     out = Path(config.out)
     upstream = ("extract", "fit_planes") if config.plane == "lidar" else ("extract",)
     kept = []
     for task in tasks:
-        if all(is_done(out / stage / task.split / task.segment) for stage in upstream):
+        failed = [stage for stage in upstream if not is_done(out / stage / task.split / task.segment)
+                  and failure_path(out / stage, task).is_file()]  # fmt: skip
+        if not failed:
             kept.append(task)
             continue
-        tqdm.write(f"rp2build build-samples: {task.split}/{task.segment}: an earlier stage did not complete it; "
-                   "skipped", file=sys.stderr)  # fmt: skip
+        tqdm.write(f"rp2build build-samples: {task.split}/{task.segment}: failed in {failed[0]}; skipped",
+                   file=sys.stderr)  # fmt: skip
         stale = failure_path(stage_dir(config.out), task)
         if stale.exists():
             stale.unlink()

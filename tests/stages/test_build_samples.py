@@ -4,12 +4,12 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
-from rp2build.config import BuildSamplesConfig, VerifyConfig
+from rp2build.config import BuildSamplesConfig, MakeSplitsConfig, VerifyConfig
 from rp2build.geometry.camera import Intrinsics
 from rp2build.geometry.frames import invert_rigid, make_transform, rotation_from_rpy
 from rp2build.io.atomic import MARKER, read_json
 from rp2build.io.samples import IMAGE_COLUMNS, decode_image, iter_sample_rows
-from rp2build.stages import build_samples, verify
+from rp2build.stages import build_samples, make_splits, verify
 from rp2build.stages.build_samples import LidarSpacing, relative_transform, visible_points
 from schemas import SAMPLE_SCHEMA, validate_table
 from tests.stages.conftest import DEFAULT_SEGMENTS, make_synth_root
@@ -160,6 +160,7 @@ def test_prior_plane(synth_root, tmp_path_factory):
     assert rows and all(r["plane_source"] == "prior" and r["plane_inliers"] == 0 for r in rows)
     assert all(np.isnan(r["plane_rmse_m"]) for r in rows)
     assert all(1.9 < r["camera_height_target_m"] < 2.3 for r in rows)  # camera mounted ~2.1 m above the ground
+    assert make_splits.run(MakeSplitsConfig(out=str(prior))) == 0  # verify needs dataset.json and the manifests
     assert verify.run(VerifyConfig(out=str(prior))) == 0
 
 
@@ -205,4 +206,5 @@ def test_homography_and_ground_truth_against_the_truth_at_960x512(tmp_path_facto
           f"homography on truth road points p95 {p95:.4f} px, max {h_err.max():.4f} px ({h_err.size} points)")
     assert bad / total < 0.01
     assert p95 < 0.5
+    assert make_splits.run(MakeSplitsConfig(out=str(out960))) == 0  # verify needs dataset.json and the manifests
     assert verify.run(VerifyConfig(out=str(out960))) == 0
