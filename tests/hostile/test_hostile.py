@@ -20,6 +20,7 @@ import pytest
 
 from rp2build.io.atomic import read_json
 from rp2build.io.lock import LOCK_NAME, output_lock
+from tests.faults import fault_env
 from tests.hostile.conftest import cli, remount_read_only, rewrite_images, run_args, segment_files
 
 
@@ -194,6 +195,20 @@ def test_no_orphans_when_the_main_process_dies(hostile_root, toml, tmp_path, sig
     finally:
         for pid in _session(proc.pid):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_a_run_killed_while_writing_a_shard_leaves_no_temporary_file_after_the_rerun(hostile_root, toml, tmp_path):
+    """SIGKILL (tests/faults) as soon as build-samples has a temporary shard open; the rerun removes it."""
+    out = tmp_path / "out"
+    segment = segment_files(hostile_root)[1].stem
+    pattern = out / "samples" / "training" / ".*.tmp-*"
+    killed = cli(*run_args(hostile_root, out, toml), env=fault_env(f"build_samples:{segment}", when=pattern))
+    assert killed.returncode == -signal.SIGKILL
+    assert list(out.glob("samples/training/.*.tmp-*"))  # what the killed run left
+    again = cli(*run_args(hostile_root, out, toml))
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+    assert "temporary file(s) of an interrupted run" in again.stderr
 
 
 def test_a_resumed_run_removes_the_temporary_files_of_the_run_it_replaces(built, hostile_root, toml, tmp_path):
