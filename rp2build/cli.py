@@ -280,7 +280,13 @@ def _run_command(name: str, config: Any) -> Any:
         return run(config)
     from rp2build.io.lock import output_lock
 
-    with output_lock(config.out):
+    execution = getattr(config, "execution", None)
+    if name == "run":  # its stages' execution settings (the pipeline file's [execution] table included)
+        from rp2build.stages.pipeline import stage_configs
+
+        execution = stage_configs(config)["extract"].execution
+    shard = (execution.shard_index, execution.num_shards) if execution and execution.num_shards > 1 else None
+    with output_lock(config.out, shard):
         return run(config)
 
 

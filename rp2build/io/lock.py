@@ -31,7 +31,7 @@ LOCK_NAME = ".rp2build.lock"
 #: Temporary names of :func:`rp2build.io.atomic.atomic_path`.
 TMP_PATTERN = re.compile(r"^\..+\.tmp-\d+$")
 
-_HELD: dict[Path, int] = {}  # resolved OUT -> depth of nested output_lock calls in this process
+_HELD: dict[Path, int] = {}  # lock file -> depth of nested output_lock calls in this process
 
 
 class OutputLocked(Rp2Error):
@@ -50,6 +50,21 @@ def _describe(holder: dict) -> str:
         return "another process (no holder recorded)"
     return (f"pid {holder.get('pid')} on host {holder.get('host')} since {holder.get('started')}"
             f" ({holder.get('command', '?')})")  # fmt: skip
+
+
+def _held_elsewhere(path: Path) -> dict | None:
+    """The holder recorded in the lock file ``path`` when another process holds it, else None."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return _holder(fd)
+    finally:
+        os.close(fd)
+    return None
 
 
 def remove_leftovers(out: str | Path) -> list[Path]:
@@ -72,22 +87,28 @@ def remove_leftovers(out: str | Path) -> list[Path]:
 
 
 @contextlib.contextmanager
-def output_lock(out: str | Path) -> Iterator[None]:
+def output_lock(out: str | Path, shard: tuple[int, int] | None = None) -> Iterator[None]:
     """Hold the write lock of the output folder ``out`` (created when missing) for the block.
+
+    ``shard = (I, K)``: shard I of K of a sharded run (``--num-shards``), whose shards write the same output at
+    once by design: it locks ``.rp2build.lock.shard-I-of-K`` only (a second copy of the same shard refuses) and
+    removes no leftovers (another shard's temporary files are live); the make-splits after them does.
 
     Raises:
         OutputLocked: another live process holds it (the message names it).
         OSError: the folder cannot be created (read-only parent, permissions, a file in the way).
     """
     root = Path(out).resolve()
-    if root in _HELD:
-        _HELD[root] += 1
+    name = LOCK_NAME if shard is None else f"{LOCK_NAME}.shard-{shard[0]}-of-{shard[1]}"
+    key = root / name
+    if key in _HELD:
+        _HELD[key] += 1
         try:
             yield
         finally:
-            _HELD[root] -= 1
+            _HELD[key] -= 1
         return
-    path = root / LOCK_NAME
+    path = key
     while True:
         try:
             root.mkdir(parents=True, exist_ok=True)
@@ -111,6 +132,13 @@ def output_lock(out: str | Path) -> Iterator[None]:
             break
         os.close(fd)
     try:
+        others = sorted(root.glob(f"{LOCK_NAME}.shard-*")) if shard is None else [root / LOCK_NAME]
+        for other in others:  # a whole-output writer and the shards of a sharded run exclude each other
+            holder = _held_elsewhere(other)
+            if holder is not None:
+                if os.fstat(fd).st_size == 0:  # made by us just now: leave nothing behind
+                    path.unlink(missing_ok=True)
+                raise OutputLocked(f"{root}: in use by {_describe(holder)}; wait for it or stop it")
         stale = _holder(fd)
         if stale.get("pid"):
             print(f"rp2build: {root}: taking over the lock of a run that ended without releasing it "
@@ -123,15 +151,15 @@ def output_lock(out: str | Path) -> Iterator[None]:
         }
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(me, sort_keys=True).encode(), 0)
-        removed = remove_leftovers(root)
+        removed = remove_leftovers(root) if shard is None else []
         if removed:
             print(f"rp2build: {root}: removed {len(removed)} temporary file(s) of an interrupted run",
                   file=sys.stderr)  # fmt: skip
-        _HELD[root] = 1
+        _HELD[key] = 1
         try:
             yield
         finally:
-            del _HELD[root]
+            del _HELD[key]
             with contextlib.suppress(OSError):  # released cleanly: no lock file is left behind
                 path.unlink()
     finally:

@@ -46,3 +46,30 @@ def test_remove_leftovers_only_takes_temporary_names(tmp_path):
         path.write_text("")
     assert sorted(remove_leftovers(tmp_path)) == sorted(gone)
     assert all(p.exists() for p in keep) and not any(p.exists() for p in gone)
+
+
+def test_shards_of_one_run_write_at_once_but_exclude_a_whole_output_writer(tmp_path):
+    with output_lock(tmp_path, shard=(0, 2)):
+        with output_lock(tmp_path, shard=(0, 2)):  # re-entrant
+            pass
+        proc = subprocess.Popen([sys.executable, "-c", HOLD.replace("(sys.argv[1])", "(sys.argv[1], (1, 2))"),
+                                 str(tmp_path)], stdout=subprocess.PIPE, text=True)  # fmt: skip
+        try:
+            assert proc.stdout.readline().strip() == "held"  # shard 1 of 2 beside shard 0 of 2
+        finally:
+            proc.kill()
+            proc.wait()
+        (tmp_path / ".x.tmp-5").write_text("")
+    proc = subprocess.Popen([sys.executable, "-c", HOLD.replace("(sys.argv[1])", "(sys.argv[1], (1, 2))"),
+                             str(tmp_path)], stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        with pytest.raises(OutputLocked, match=f"pid {proc.pid}"):
+            with output_lock(tmp_path):
+                pass
+        assert not (tmp_path / LOCK_NAME).exists() and (tmp_path / ".x.tmp-5").exists()
+    finally:
+        proc.kill()
+        proc.wait()
+    with output_lock(tmp_path):
+        assert not (tmp_path / ".x.tmp-5").exists()  # the whole-output writer cleans up
