@@ -298,6 +298,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     import os
     import signal
+    import threading
     import traceback
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -311,6 +312,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     name, rest = argv[0], argv[1:]
     defaults = {signal.SIGTERM: signal.SIG_DFL, signal.SIGINT: signal.default_int_handler}
     replaced = {sig: signal.getsignal(sig) for sig, default in defaults.items() if signal.getsignal(sig) is default}
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        replaced = {}
     for sig in replaced:
         signal.signal(sig, _on_signal)
     config = None

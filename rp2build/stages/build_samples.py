@@ -872,7 +872,10 @@ def check_crops(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> None:
         ConfigError: the crop reaches outside some camera's image (names the camera and the segment).
     """
     for task in tasks:
-        info = read_json(Path(config.out) / "extract" / task.split / task.segment / "segment.json")
+        unit = Path(config.out) / "extract" / task.split / task.segment
+        if not is_done(unit):  # this stage fails it, saying why
+            continue
+        info = read_json(unit / "segment.json")
         cameras = info.get("cameras") or {}
         for cam in sorted({int(c) for c, _t, _s in info["plan"]["pairs"]}):
             cal = cameras.get(str(cam))

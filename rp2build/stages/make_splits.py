@@ -121,6 +121,9 @@ def run(config: MakeSplitsConfig) -> int:
     for (_split, seg), c in per_segment.items():
         if seg in segments:
             segments[seg]["skipped"] = dict(sorted(c.items()))
+    for (_split, seg), info in _markers(out, "build_samples").items():
+        if seg in segments and info.get("bad_frames"):  # damaged images: file, camera, timestamp, problem
+            segments[seg]["bad_frames"] = info["bad_frames"]
     failed = _failures(out)
 
     configs = {}

@@ -75,6 +75,8 @@ def test_a_broken_start_marker_costs_only_the_pairs_of_that_frame(copy_root, tom
     dataset = read_json(tmp_path / "out" / "dataset.json")
     assert dataset["segments"][bad_file.stem]["samples"] == 3  # 5 pairs, two use frame 3
     assert dataset["segments"][bad_file.stem]["skipped"] == {"bad_frame": 2}
+    (frame,) = dataset["segments"][bad_file.stem]["bad_frames"]
+    assert frame["file"] == str(bad_file) and frame["camera"] == "FRONT" and "SOI" in frame["problem"]
 
 
 # ----------------------------------------------------------------------------------------------------------
