@@ -242,33 +242,126 @@ def _top_parser() -> argparse.ArgumentParser:
         epilog="Run 'rp2build COMMAND --help' for the options of a command.",
     )
     parser.add_argument("--version", action="version", version=f"rp2build {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error (also after a command)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, cmd in COMMANDS.items():
         sub.add_parser(name, help=cmd.help, add_help=False)
     return parser
 
 
+#: Commands that write a build's output folder (``--out``): one at a time per folder (``rp2build.io.lock``).
+WRITERS = frozenset({"extract", "fit-planes", "build-samples", "make-splits", "run"})
+#: ``--debug`` (anywhere on the command line) or this environment variable: show tracebacks.
+DEBUG_ENV = "RP2BUILD_DEBUG"
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into an exception so that pools, locks and temporary files are cleaned up on the way out
+    (as SIGINT's ``KeyboardInterrupt``), with a deadline (:data:`EXIT_GRACE_S`)."""
+
+
+#: After SIGTERM or SIGINT, the process exits at the latest this long after the signal, cleaned up or not (an
+#: exception raised inside a lock of the process pool may leave its cleanup waiting forever).
+EXIT_GRACE_S = 5.0
+
+
+def _exit_later(status: int) -> None:
+    import os
+    import time
+
+    time.sleep(EXIT_GRACE_S)
+    os._exit(status)
+
+
+def _on_signal(signum: int, frame: Any) -> None:
+    import signal
+    import threading
+
+    threading.Thread(target=_exit_later, args=(128 + signum,), daemon=True).start()
+    raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+
+
+def environment_error(exc: OSError, folder: str | None = None) -> str:
+    """One line for an error of the environment (read-only or full disk, permissions, a folder for a file ...):
+    the path (``folder``, the command's output, when the error names none) and the reason."""
+    import os
+
+    paths = [p for p in (exc.filename, exc.filename2) if p is not None] or ([folder] if folder else [])
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if isinstance(exc, FileExistsError) and paths and not os.path.isdir(paths[0]):
+        reason = "exists and is not a folder"
+    where = " -> ".join(str(p) for p in paths)
+    return f"{where}: {reason.lower()}" if where else reason.lower()
+
+
+def _run_command(name: str, config: Any) -> Any:
+    run = _load(COMMANDS[name].run)
+    if name not in WRITERS:
+        return run(config)
+    from rp2build.io.lock import output_lock
+
+    execution = getattr(config, "execution", None)
+    if name == "run":  # its stages' execution settings (the pipeline file's [execution] table included)
+        from rp2build.stages.pipeline import stage_configs
+
+        execution = stage_configs(config)["extract"].execution
+    shard = (execution.shard_index, execution.num_shards) if execution and execution.num_shards > 1 else None
+    with output_lock(config.out, shard):
+        return run(config)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit status."""
+    """Entry point of the console script; returns the exit status.
+
+    Errors are one line on stderr and a non-zero exit: the package's own (1), the environment's (``OSError``: 1,
+    naming the path and the reason), an interrupt (130; SIGTERM 143); ``--debug`` adds the traceback.
+    """
+    import os
+    import signal
+    import threading
+    import traceback
+
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or bool(os.environ.get(DEBUG_ENV))
+    argv = [a for a in argv if a != "--debug"]
     if not argv or argv[0] not in COMMANDS:
         parser = _top_parser()
         parser.parse_args(argv)  # --help, --version, or an error for an unknown command
         parser.print_help()
         return 2
     name, rest = argv[0], argv[1:]
+    defaults = {signal.SIGTERM: signal.SIG_DFL, signal.SIGINT: signal.default_int_handler}
+    replaced = {sig: signal.getsignal(sig) for sig, default in defaults.items() if signal.getsignal(sig) is default}
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        replaced = {}
+    for sig in replaced:
+        signal.signal(sig, _on_signal)
+    config = None
     try:
         needs = COMMANDS[name].needs
         if needs is not None:
             require(*needs, what=name)
         config = config_from_argv(name, rest)
-        result = _load(COMMANDS[name].run)(config)
+        result = _run_command(name, config)
     except Rp2Error as exc:
+        if debug:
+            traceback.print_exc()
         print(f"rp2build {name}: error: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"rp2build {name}: error: {environment_error(exc, getattr(config, 'out', None))}", file=sys.stderr)
+        return 1
+    except Terminated:
+        print(f"rp2build {name}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f"rp2build {name}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        for sig, handler in replaced.items():
+            signal.signal(sig, handler)
     return int(result) if isinstance(result, int) and not isinstance(result, bool) else 0
 
 

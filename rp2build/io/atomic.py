@@ -43,16 +43,27 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
-def write_bytes(path: str | Path, data: bytes, *, if_changed: bool = False) -> bool:
-    """Write ``data`` to ``path`` atomically; with ``if_changed``, leave a file that already holds exactly
-    ``data`` untouched (its bytes and modification time). Returns True when the file was written."""
+def write_bytes(path: str | Path, data: bytes, *, if_changed: bool = True) -> bool:
+    """Write ``data`` to ``path`` atomically. With ``if_changed`` (the default) a file that already holds exactly
+    ``data`` is left untouched, bytes and modification time (a rerun over a complete output, even a read-only
+    one, rewrites none of its configs, markers and manifests). Returns True when the file was written.
+
+    Raises:
+        OSError: the write failed (read-only or full filesystem, permissions); it names ``path`` (or the
+            folder that could not be made), not the temporary file.
+    """
     if if_changed and _holds(Path(path), data):
         return False
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+    try:
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+    except OSError as exc:
+        if exc.filename is None or str(exc.filename) != str(_tmp_name(Path(path))):
+            raise
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc
     return True
 
 

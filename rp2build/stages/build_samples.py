@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import functools
 import shutil
+import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +48,6 @@ import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm.auto import tqdm
 
 from rp2build.config import BuildSamplesConfig, config_as_dict
 from rp2build.errors import InputError, Rp2Error, StageError
@@ -70,8 +70,10 @@ from rp2build.io.atomic import is_done, mark_done, read_json, reset_unit, write_
 from rp2build.io.npz import npz_bytes
 from rp2build.io.provenance import Provenance, current_marker, invalidate, stage_fields, unit_key
 from rp2build.io.samples import ShardWriter, encode_image, table_rows
-from rp2build.runner import SegmentTask, run_segments
+from rp2build.progress import tqdm
+from rp2build.runner import SegmentTask, failure_path, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
+from rp2build.sources.jpeg import decode_checked
 from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES
 from schemas import SAMPLE_SCHEMA_V2
 
@@ -320,11 +322,12 @@ def _raw_image(jpeg: bytes, cam: _CameraSetup, where: str) -> np.ndarray:
     """The raw decoded camera image, (H_raw, W_raw, 3) uint8 BGR, as the sensor made it.
 
     Every resampling of a camera image starts from this one function: the undistort + crop + resize remap and
-    the exact rolling-shutter warp of the source (:func:`_warp_source_exact`).
+    the exact rolling-shutter warp of the source (:func:`_warp_source_exact`). Raises :class:`BadFrame` when the
+    JPEG is damaged (``decode_checked``).
     """
-    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    img, problem = decode_checked(jpeg)
     if img is None:
-        raise InputError(f"{where}: cannot decode the JPEG ({len(jpeg)} bytes)")
+        raise BadFrame(problem)
     if img.shape[:2] != (cam.raw.height_px, cam.raw.width_px):
         raise InputError(
             f"{where}: image is {img.shape[1]}x{img.shape[0]}, calibration says {cam.raw.width_px}x{cam.raw.height_px}"
@@ -535,6 +538,18 @@ class _Skip(Exception):
         self.reason = reason
 
 
+#: Skip reason of a pair whose target or source image is damaged (``rp2build.sources.jpeg``).
+BAD_FRAME = "bad_frame"
+
+
+class BadFrame(Exception):
+    """An image whose JPEG is damaged (``reason``: what is wrong); costs the pairs that use it, not the segment."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
 def _world_plane(config: BuildSamplesConfig, planes: dict[int, dict[str, Any]], target_us: int,
                  pose_t: _Pose) -> tuple[Plane, str, int, float]:
     """(plane in world, plane_source, inliers, rmse) of the target frame."""
@@ -583,6 +598,7 @@ class _SegmentBuilder:
         self.poses = _read_poses(self.ext / "poses.parquet", task.segment)
         self.spacing = LidarSpacing.from_calibration((self.info.get("lidars") or {}).get("1"), config.lidar_columns)
         self.cameras: dict[int, _CameraSetup] = {}
+        self.bad_frames: dict[tuple[int, int], dict[str, Any]] = {}  # damaged images, reported once each
         self.pairs = sorted((int(t), int(c), int(s)) for c, t, s in self.info["plan"]["pairs"])
 
     def camera(self, cam: int) -> _CameraSetup:
@@ -710,6 +726,7 @@ class _SegmentBuilder:
             "npz": int(stats["npz"]),
             "shutter": {name: dict(sorted(c.items())) for name, c in self.shutter_models.items() if c},
             "shutter_invalid_assumed_global": dict(sorted(self.shutter_invalid.items())),
+            "bad_frames": [self.bad_frames[k] for k in sorted(self.bad_frames)],
         }
         tqdm.write(
             f"rp2build build-samples: {task.split}/{task.segment}: {writer.rows} samples of {len(self.pairs)} pairs"
@@ -718,15 +735,33 @@ class _SegmentBuilder:
         return info
 
     def _image(self, key: tuple[int, int], images: _SortedRows, processed: dict, cam: _CameraSetup) -> _FrameImage:
+        if key in self.bad_frames:
+            raise _Skip(BAD_FRAME)
         if key not in processed:
             row = images.get(key)
             if row is None:
                 raise InputError(f"images.parquet has no image of frame {key[0]} camera {key[1]}",
                                  segment=self.task.segment, path=str(images.path))
-            raw = prepare_raw_image(_raw_image(row["jpeg"], cam, f"frame {key[0]} camera {key[1]}"),
-                                    cam.scale_x, cam.scale_y, self.config)
+            try:
+                raw = prepare_raw_image(_raw_image(row["jpeg"], cam, f"frame {key[0]} camera {key[1]}"),
+                                        cam.scale_x, cam.scale_y, self.config)
+            except BadFrame as bad:
+                self.bad_frames[key] = self._report_bad_frame(key, bad.reason)
+                raise _Skip(BAD_FRAME) from None
             processed[key] = _FrameImage(_stored_from_raw(raw, cam, self.config), self.config, raw)
         return processed[key]
+
+    def _report_bad_frame(self, key: tuple[int, int], problem: str) -> dict[str, Any]:
+        """A damaged image: named on stderr (file, segment, camera, timestamp); its pairs are skipped."""
+        source = (self.info.get("input") or {}).get("camera_image") or str(self.ext / "images.parquet")
+        if isinstance(source, dict):  # an input record with its fingerprint
+            source = source.get("path") or str(self.ext / "images.parquet")
+        record = {"timestamp_us": key[0], "camera": CAMERA_NAMES.get(key[1], str(key[1])), "file": source,
+                  "problem": problem}  # fmt: skip
+        tqdm.write(f"rp2build build-samples: warning: bad frame: file {source}, segment {self.task.segment}, "
+                   f"camera {record['camera']}, timestamp {key[0]} us: {problem}; its pairs are skipped",
+                   file=sys.stderr)  # fmt: skip
+        return record
 
     def build_pair(
         self, t: int, cam_id: int, s: int, images: _SortedRows, lidar: _SortedRows, processed: dict, stats: Counter
@@ -925,6 +960,46 @@ def _build_segment(config: BuildSamplesConfig, task: SegmentTask) -> dict[str, A
     return info
 
 
+def check_crops(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> None:
+    """The crop against the image size of every planned camera of every task, before any work: one error.
+
+    Raises:
+        ConfigError: the crop reaches outside some camera's image (names the camera and the segment).
+    """
+    for task in tasks:
+        unit = Path(config.out) / "extract" / task.split / task.segment
+        if not is_done(unit):  # this stage fails it, saying why
+            continue
+        info = read_json(unit / "segment.json")
+        cameras = info.get("cameras") or {}
+        for cam in sorted({int(c) for c, _t, _s in info["plan"]["pairs"]}):
+            cal = cameras.get(str(cam))
+            if cal is not None:
+                where = f"camera {CAMERA_NAMES.get(cam, cam)} of segment {task.segment}"
+                config.check_crop(int(cal["width_px"]), int(cal["height_px"]), where)
+
+
+def _upstream_done(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> list[SegmentTask]:
+    """The tasks less those that failed in an earlier stage (extract, or fit-planes with LiDAR planes): they are
+    counted there, once, and an old failure record of this stage for them is removed. A segment an earlier stage
+    left unfinished without a failure record stays: this stage fails it, saying so."""
+    out = Path(config.out)
+    upstream = ("extract", "fit_planes") if config.plane == "lidar" else ("extract",)
+    kept = []
+    for task in tasks:
+        failed = [stage for stage in upstream if not is_done(out / stage / task.split / task.segment)
+                  and failure_path(out / stage, task).is_file()]  # fmt: skip
+        if not failed:
+            kept.append(task)
+            continue
+        tqdm.write(f"rp2build build-samples: {task.split}/{task.segment}: failed in {failed[0]}; skipped",
+                   file=sys.stderr)  # fmt: skip
+        stale = failure_path(stage_dir(config.out), task)
+        if stale.exists():
+            stale.unlink()
+    return kept
+
+
 def tasks_of(config: BuildSamplesConfig) -> list[SegmentTask]:
     """One task per extracted segment folder (``OUT/extract/<split>/<segment>/``), sorted by split and name.
 
@@ -939,6 +1014,7 @@ def tasks_of(config: BuildSamplesConfig) -> list[SegmentTask]:
         for seg_dir in sorted(p for p in split_dir.iterdir() if p.is_dir() and not p.name.startswith(("_", "."))):
             if not config.segments or seg_dir.name in config.segments:
                 tasks.append(SegmentTask(split_dir.name, seg_dir.name))
+    tasks = _upstream_done(config, tasks)
     if config.segments:
         missing = sorted(set(config.segments) - {t.segment for t in tasks})
         if missing:
@@ -954,6 +1030,7 @@ def run(config: BuildSamplesConfig) -> int:
     tasks = tasks_of(config)
     if not tasks:
         raise StageError(f"{Path(config.out) / 'extract'}: no extracted segment found")
+    check_crops(config, tasks)
     out = stage_dir(config.out)
     write_json(out / "_CONFIG.json", config_as_dict(config), if_changed=True)
     results = run_segments(STAGE, out, tasks, functools.partial(_build_segment, config), config.execution)
@@ -961,5 +1038,6 @@ def run(config: BuildSamplesConfig) -> int:
     rows = sum(int(r.info.get("rows", 0)) for r in results if r.ok)
     tqdm.write(f"rp2build build-samples: {rows} samples from {len(results) - len(failed)} segment(s)")
     if failed:
-        tqdm.write(f"rp2build build-samples: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})")
+        tqdm.write(f"rp2build build-samples: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})",
+                   file=sys.stderr)  # fmt: skip
     return 1 if failed else 0

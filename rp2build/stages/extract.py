@@ -22,6 +22,7 @@ import contextlib
 import functools
 import heapq
 import statistics
+import sys
 from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -32,7 +33,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
-from tqdm.auto import tqdm
 
 from rp2build.config import ExtractConfig, config_as_dict
 from rp2build.errors import ConfigError, StageError
@@ -42,6 +42,7 @@ from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
 from rp2build.io.atomic import atomic_path, mark_done, reset_unit, write_json
 from rp2build.io.provenance import Provenance, current_marker, file_fingerprint, invalidate, stage_fields
 from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs, segment_phase
+from rp2build.progress import tqdm
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures
 from rp2build.sources import waymo_schema as ws
@@ -875,7 +876,7 @@ def tasks_of(dataset: Any, config: ExtractConfig) -> list[SegmentTask]:
     tasks = []
     for split in config.splits:
         if split not in available:
-            tqdm.write(f"rp2build extract: no {split!r} folder in {config.input}; skipped")
+            tqdm.write(f"rp2build extract: no {split!r} folder in {config.input}; skipped", file=sys.stderr)
             continue
         names = dataset.segments(split)
         if config.segments:
@@ -947,6 +948,7 @@ def run(config: ExtractConfig) -> int:
     results = run_segments(STAGE, out, tasks, functools.partial(_extract_segment, dataset, config), config.execution)
     failed = [r for r in results if not r.ok]
     if failed:
-        tqdm.write(f"rp2build extract: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})")
+        tqdm.write(f"rp2build extract: {len(failed)} of {len(results)} segment(s) failed (see {out / '_failed'})",
+                   file=sys.stderr)  # fmt: skip
     return 1 if failed else 0
 

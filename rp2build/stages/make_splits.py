@@ -44,12 +44,15 @@ def _markers(out: Path, stage: str) -> dict[tuple[str, str], dict[str, Any]]:
 
 
 def _failures(out: Path) -> list[dict[str, Any]]:
-    failed = []
+    """One record per failed segment, under the first stage where it failed, with the file that caused it."""
+    failed: dict[tuple[str, str], dict[str, Any]] = {}
     for stage in STAGES:
         for f in sorted((out / stage / "_failed").glob("*.json")):
             rec = read_json(f)
-            failed.append({k: rec.get(k) for k in ("stage", "split", "segment", "error", "type")})
-    return failed
+            key = (rec.get("split"), rec.get("segment"))
+            if key not in failed:
+                failed[key] = {k: rec.get(k) for k in ("stage", "split", "segment", "error", "type", "file")}
+    return list(failed.values())
 
 
 def _stage_configs(markers_of: dict[str, dict[tuple[str, str], dict[str, Any]]]) -> dict[str, Any]:
@@ -198,6 +201,9 @@ def run(config: MakeSplitsConfig) -> int:
     for (_split, seg), c in per_segment.items():
         if seg in segments:
             segments[seg]["skipped"] = dict(sorted(c.items()))
+    for (_split, seg), info in _markers(out, "build_samples").items():
+        if seg in segments and info.get("bad_frames"):  # damaged images: file, camera, timestamp, problem
+            segments[seg]["bad_frames"] = info["bad_frames"]
     failed = _failures(out)
     shutter = _shutter_and_projection(out, segments)
 
