@@ -62,7 +62,25 @@ _COLUMNS: tuple[tuple[str, pa.DataType, str], ...] = (
     ("plane_rmse_m", pa.float32(), "residual of the plane fit, metres"),
     ("road_error_unwarped", pa.float32(), "mean |I_t - I_s| (0..1) on road ground-truth pixels, before warping"),
     ("road_error_warped", pa.float32(), "mean |I_t - I_s^w| (0..1) on road ground-truth pixels, after warping"),
+    # --- moving objects and LiDAR returns (issue 13; schema v2 material, optional here) ---------------------
+    # Null where the segment has no lidar_box (the reason is counted in dataset.json); a shard written before
+    # these columns existed still validates (they are in _OPTIONAL). Masks: 1-bit PNG at the stored size,
+    # 255 where the nearest labelled box a pixel's ray meets is moving (boxes moved to the capture time).
+    ("gt_moving", pa.list_(pa.int8()), "1 where the ground-truth point lies in a moving object's box, else 0"),
+    ("gt_object_type", pa.list_(pa.int8()), "Waymo object type of the box of the point (1 vehicle ...), 0 none"),
+    ("gt_object_id", pa.list_(pa.int32()), "index into object_ids of the box the point lies in, -1 none"),
+    ("object_ids", pa.list_(pa.string()), "laser_object_id of every box of the target frame (gt_object_id indexes it)"),
+    ("gt_return", pa.list_(pa.int8()), "LiDAR return of each ground-truth point: 1 first, 2 second"),
+    ("moving_mask_target", pa.binary(), "1-bit PNG, stored size: target pixels showing a moving object's box"),
+    ("moving_mask_source", pa.binary(), "1-bit PNG, stored size: the same for the source image (its own boxes)"),
+    ("moving_object_count", pa.int32(), "moving boxes of the target frame whose box shows in the target image"),
+    ("moving_pixel_count", pa.int32(), "pixels set in moving_mask_target"),
 )
+
+#: Columns a shard may lack (written from issue 13 on); when present they must have their type. All nullable.
+_OPTIONAL = frozenset({"gt_moving", "gt_object_type", "gt_object_id", "object_ids", "gt_return",
+                       "moving_mask_target", "moving_mask_source", "moving_object_count", "moving_pixel_count"})
+_NULLABLE = _NULLABLE | _OPTIONAL
 
 #: The explicit Arrow schema of a sample row, columns in the order of ``SAMPLES.md``; each field carries its
 #: one-line meaning in metadata key ``doc``.
@@ -105,6 +123,8 @@ def validate_table(table: pa.Table | pa.Schema) -> None:
     for want in SAMPLE_SCHEMA:
         index = schema.get_field_index(want.name)
         if index < 0:
+            if want.name in _OPTIONAL and want.name not in schema.names:
+                continue
             if want.name in schema.names:  # get_field_index returns -1 for duplicates too
                 raise SchemaError(f"sample schema v{SCHEMA_VERSION}: column {want.name!r} appears more than once")
             raise SchemaError(f"sample schema v{SCHEMA_VERSION}: column {want.name!r} is missing")

@@ -15,6 +15,7 @@ KEY_SEGMENT = "key.segment_context_name"
 KEY_TIMESTAMP = "key.frame_timestamp_micros"
 KEY_CAMERA = "key.camera_name"
 KEY_LASER = "key.laser_name"
+KEY_LASER_OBJECT = "key.laser_object_id"
 
 TRANSFORM = pa.list_(pa.float64(), 16)
 SHAPE3 = pa.list_(pa.int32(), 3)
@@ -86,6 +87,19 @@ ST_LIDAR_COUNTS_TYPES = _col(_ST, "lidar_object_counts.types")
 ST_LIDAR_COUNTS_COUNTS = _col(_ST, "lidar_object_counts.counts")
 ST_CAMERA_COUNTS_TYPES = _col(_ST, "camera_object_counts.types")
 ST_CAMERA_COUNTS_COUNTS = _col(_ST, "camera_object_counts.counts")
+
+# --- lidar_box (optional; moving objects, issue 13) -------------------------------------------------------
+LIDAR_BOX = "lidar_box"
+_LB = "LiDARBoxComponent"
+LB_CENTER = tuple(_col(_LB, f"box.center.{a}") for a in "xyz")
+LB_SIZE = tuple(_col(_LB, f"box.size.{a}") for a in "xyz")
+LB_HEADING = _col(_LB, "box.heading")
+LB_TYPE = _col(_LB, "type")
+LB_SPEED = tuple(_col(_LB, f"speed.{a}") for a in "xyz")
+LB_ACCELERATION = tuple(_col(_LB, f"acceleration.{a}") for a in "xyz")
+LB_NUM_POINTS = _col(_LB, "num_lidar_points_in_box")
+LB_NUM_TOP_POINTS = _col(_LB, "num_top_lidar_points_in_box")
+LB_DIFFICULTY = tuple(_col(_LB, f"difficulty_level.{k}") for k in ("detection", "tracking"))
 
 
 #: Declared Arrow schema of every component this project reads, in Waymo's column order.
@@ -177,13 +191,26 @@ SCHEMAS: dict[str, pa.Schema] = {
             (ST_CAMERA_COUNTS_COUNTS, pa.list_(pa.int32())),
         ]
     ),
+    LIDAR_BOX: pa.schema(
+        [
+            (KEY_SEGMENT, pa.string()),
+            (KEY_TIMESTAMP, pa.int64()),
+            (KEY_LASER_OBJECT, pa.string()),
+            *[(c, pa.float64()) for c in (*LB_CENTER, *LB_SIZE, LB_HEADING)],
+            (LB_TYPE, pa.int8()),
+            *[pa.field(c, pa.float64(), nullable=True) for c in (*LB_SPEED, *LB_ACCELERATION)],
+            (LB_NUM_POINTS, pa.int64()),
+            (LB_NUM_TOP_POINTS, pa.int64()),
+            *[(c, pa.int8()) for c in LB_DIFFICULTY],
+        ]
+    ),
 }
 
-#: Components a segment must have for the build; ``lidar_segmentation`` and ``stats`` may be absent.
+#: Components a segment must have for the build; ``lidar_segmentation``, ``stats`` and ``lidar_box`` may be absent.
 REQUIRED_COMPONENTS: tuple[str, ...] = (
     CAMERA_IMAGE, CAMERA_CALIBRATION, LIDAR, LIDAR_CALIBRATION, LIDAR_POSE, VEHICLE_POSE,
 )  # fmt: skip
-OPTIONAL_COMPONENTS: tuple[str, ...] = (LIDAR_SEGMENTATION, STATS)
+OPTIONAL_COMPONENTS: tuple[str, ...] = (LIDAR_SEGMENTATION, STATS, LIDAR_BOX)
 
 
 def component_path(root: str, split: str, component: str, segment: str) -> str:

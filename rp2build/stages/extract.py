@@ -39,10 +39,12 @@ from rp2build.errors import ConfigError, StageError
 from rp2build.geometry.camera import Intrinsics, normalize_pixels, project_distorted, undistort_normalized
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
 from rp2build.io.atomic import atomic_path, is_done, mark_done, read_marker, reset_unit, write_json
+from rp2build.io.boxes import write_boxes
 from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures
 from rp2build.sources import waymo_schema as ws
+from rp2build.sources.boxes import read_lidar_boxes
 from rp2build.sources.records import CameraCalibration, FrameStats, LidarCalibration, LidarPoints
 
 STAGE = "extract"
@@ -71,6 +73,7 @@ LIDAR_SCHEMA = pa.schema(
         ("points_vehicle", pa.list_(pa.float32())),
         ("label", pa.list_(pa.int8())),
         ("laser", pa.list_(pa.int8())),
+        ("return_index", pa.list_(pa.int8())),  # 1 or 2: first or second LiDAR return (issue 13)
     ]
 )
 
@@ -260,6 +263,7 @@ class _KeptLidar:
     points: np.ndarray  # (N, 3) float32, vehicle
     label: np.ndarray  # (N,) int8
     laser: np.ndarray  # (N,) int8
+    return_index: np.ndarray | None = None  # (N,) int8, 1 or 2 (None: 1 for every point)
 
 
 def _calibration_dict(cal: CameraCalibration) -> dict[str, Any]:
@@ -377,6 +381,8 @@ def _lidar_table(kept: Mapping[int, _KeptLidar]) -> pa.Table:
             "points_vehicle": _list_array([f.points.reshape(-1) for f in frames], pa.float32()),
             "label": _list_array([f.label for f in frames], pa.int8()),
             "laser": _list_array([f.laser for f in frames], pa.int8()),
+            "return_index": _list_array([np.ones(f.laser.shape, np.int8) if f.return_index is None
+                                         else f.return_index for f in frames], pa.int8()),  # fmt: skip
         },
         schema=LIDAR_SCHEMA,
     )
@@ -516,6 +522,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         velocities = {cam: segment.camera_velocities(cam) for cam in sorted({*cameras, feature_camera})}
         stats = segment.stats()
         labelled = sorted(int(t) for t in segment.labelled_timestamps())
+        box_rows, box_absent = read_lidar_boxes(segment)  # optional lidar_box (issue 13)
         # A frame whose vehicle pose is not finite has no usable LiDAR (its sweep cannot be placed): it can be
         # neither a target nor a prior, and is counted as an invalid pose.
         bad_vehicle_pose = {t for t, pose in vehicle_poses.items() if not np.all(np.isfinite(pose))}
@@ -574,6 +581,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                             points=lidar.points_vehicle[mask].astype(np.float32),
                             label=labels.astype(np.int8),
                             laser=lidar.laser[mask].astype(np.int8),
+                            return_index=lidar.return_index[mask].astype(np.int8),
                         ))  # fmt: skip
                     del frame, lidar
                     bar.update(1)
@@ -594,6 +602,11 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
             for t, cam, jpeg in _image_rows(segment, plan.pairs, cameras, task.segment):
                 image_writer.add(_images_table({(t, cam): jpeg}))
         sizes["images.parquet"] = (unit / "images.parquet").stat().st_size
+        # Labelled boxes of the planned frames, their motion from every frame's boxes (issue 13).
+        boxes_info = write_boxes(unit / "boxes.parquet", box_rows, box_absent, vehicle_poses,
+                                 [t for p in plan.pairs for t in (p.target_us, p.source_us)])  # fmt: skip
+        if boxes_info["status"] == "present":
+            sizes["boxes.parquet"] = (unit / "boxes.parquet").stat().st_size
         inputs = _input_paths(segment)
     finally:
         spill.close()
@@ -620,6 +633,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "prior_frames": sorted(set(priors.values())),
         "prior_of": {str(t): p for t, p in sorted(priors.items())},
         "lidar_frames": sorted(kept),
+        "boxes": boxes_info,
     }
     segment_json = unit / "segment.json"
     write_json(segment_json, info_json)
@@ -634,6 +648,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "lidar_frames": len(kept),
         "lidar_points": int(sum(kept.values())),
         "skipped": dict(sorted(plan.skipped.items())),
+        "boxes": boxes_info,
     }
     tqdm.write(
         f"rp2build extract: {task.split}/{task.segment}: {len(plan.pairs)} pairs, {len(kept)} LiDAR frames, "

@@ -11,6 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rp2build.sources import waymo_schema as ws
+from rp2build.sources.synthetic.boxes import box_truth_arrays, lidar_box_rows
 from rp2build.sources.synthetic.config import SegmentSpec, SynthConfig, resolve_segments
 from rp2build.sources.synthetic.drive import Drive
 from rp2build.sources.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
@@ -82,12 +83,15 @@ def write_segment(spec: SegmentSpec, root: str | Path, *, overwrite: bool = Fals
     try:
         with writer:
             writer.write_calibrations(drive.rigs, drive.lidar)
+            boxes = box_truth_arrays(drive)
             for i in order:
-                writer.add_frame(drive.frame(i), spec.time_of_day, spec.location, spec.weather)
+                frame = drive.frame(i)
+                writer.add_frame(frame, spec.time_of_day, spec.location, spec.weather)
+                writer.files[ws.LIDAR_BOX].add_many(lidar_box_rows(drive, frame, spec.name, boxes))  # issue 13
                 bar.update(1)
     finally:
         bar.close()
-    write_truth(root, spec.split, spec.name, build_truth_arrays(drive), params)
+    write_truth(root, spec.split, spec.name, {**build_truth_arrays(drive), **boxes}, params)
     return SyntheticSegment(spec.split, spec.name, spec.frames, spec.scene, paths, str(npz), str(js), False,
                             time.perf_counter() - start)  # fmt: skip
 
