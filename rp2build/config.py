@@ -239,6 +239,9 @@ class BuildSamplesConfig:
     lidar_columns: int = _f(2650, "azimuth samples per LiDAR turn (TOP: 2650), for the footprint of a point")
     png_compression: int = _f(1, "PNG compression level of the stored images (0-9; 1 is fast, all are lossless)")
     jpeg_quality: int = _f(95, "JPEG quality of the stored images when image_format = jpeg")
+    moving_speed_mps: float = _f(0.5, "a labelled box moves when its track speed (world) exceeds this (m/s)")
+    box_margin_m: float = _f(0.2, "ground-truth points within this of a box (length, width, top) belong to it")
+    box_ground_clearance_m: float = _f(0.1, "points this close above a box bottom (the road) are not in it")
     segments: tuple[str, ...] = _f((), "only these segment names (default: every extracted segment)")
     scenes: SceneRulesConfig = field(default_factory=SceneRulesConfig, metadata={"help": "scene rules"})
     execution: ExecutionConfig = field(

@@ -36,6 +36,8 @@ def _column_array(field: pa.Field, values: list[Any]) -> pa.Array:
         flat = np.asarray(values, dtype=typ.value_type.to_pandas_dtype()).reshape(len(values), typ.list_size)
         return pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), type=typ.value_type), typ.list_size)
     if pa.types.is_list(typ):
+        if any(v is None for v in values):  # a nullable list column with null rows
+            return pa.array([None if v is None else np.asarray(v).tolist() for v in values], type=typ)
         dtype = typ.value_type.to_pandas_dtype()
         parts = [np.asarray(v, dtype=dtype).ravel() for v in values]
         offsets = np.zeros(len(parts) + 1, dtype=np.int32)

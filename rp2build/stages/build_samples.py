@@ -51,6 +51,7 @@ from rp2build.io.samples import ShardWriter, encode_image, table_rows
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
 from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES
+from rp2build.stages.moving_objects import MovingParams, SampleBoxes
 
 STAGE = "build_samples"
 #: A ground-truth point counts as road in the QA when closer than this to the plane (metres).
@@ -421,6 +422,7 @@ class GroundTruth:
     label: np.ndarray
     projected: int
     hidden: int
+    index: np.ndarray | None = None  # (M,) int64 row of each kept point in the input points
 
 
 def ground_truth(
@@ -484,6 +486,7 @@ def ground_truth(
     return GroundTruth(
         u_px=sp.u_px, v_px=sp.v_px, col=sp.col, row=sp.row, points_optical=X, depth_m=depth, height_m=h,
         gamma=h / depth, label=labels[keep].astype(np.int8), projected=int(idx.size), hidden=int((~vis).sum()),
+        index=keep,
     )  # fmt: skip
 
 
@@ -606,6 +609,8 @@ class _SegmentBuilder:
         self.spacing = LidarSpacing.from_calibration((self.info.get("lidars") or {}).get("1"), config.lidar_columns)
         self.cameras: dict[int, _CameraSetup] = {}
         self.pairs = sorted((int(t), int(c), int(s)) for c, t, s in self.info["plan"]["pairs"])
+        self.boxes = SampleBoxes(self.ext, self.info, MovingParams(config.moving_speed_mps, config.box_margin_m,
+                                 config.box_ground_clearance_m), task.segment)  # issue 13  # fmt: skip
 
     def camera(self, cam: int) -> _CameraSetup:
         if cam not in self.cameras:
@@ -631,8 +636,8 @@ class _SegmentBuilder:
             image_uses[(s, c)] += 1
             lidar_uses[t] += 1
         images = _SortedRows(self.ext / "images.parquet", ("timestamp_us", "camera"), ("jpeg",), image_uses)
-        lidar = _SortedRows(self.ext / "lidar.parquet", ("timestamp_us",), ("labelled", "points_vehicle", "label"),
-                            lidar_uses)
+        lidar = _SortedRows(self.ext / "lidar.parquet", ("timestamp_us",),
+                            ("labelled", "points_vehicle", "label", "return_index"), lidar_uses)
         shard = shard_path(out, task.split, task.segment)
         npz_root = npz_dir(out, task.split, task.segment)
         if npz_root.exists():
@@ -677,6 +682,8 @@ class _SegmentBuilder:
             "lidar_points_projected": int(stats["projected"]),
             "lidar_points_hidden": int(stats["hidden"]),
             "npz": int(stats["npz"]),
+            "gt_points_moving": int(stats["gt_moving"]),
+            "boxes": self.info.get("boxes") or {"status": "absent", "reason": "extracted_without_boxes"},
         }
         tqdm.write(
             f"rp2build build-samples: {task.split}/{task.segment}: {writer.rows} samples of {len(self.pairs)} pairs"
@@ -800,6 +807,14 @@ class _SegmentBuilder:
             "road_error_unwarped": err_unwarped,
             "road_error_warped": err_warped,
         }
+        # Moving objects and LiDAR returns (issue 13).
+        returns = lrow.get("return_index")
+        row["gt_return"] = None if returns is None else np.asarray(returns, np.int8)[gt.index]
+        row.update(self.boxes.columns(t, s, cam_id, gt.points_optical, optical_t_from_vehicle, K, W, Himg,
+                                      pose_t.world_from_vehicle, world_from_optical_t, pose_s.world_from_vehicle,
+                                      world_from_optical_s))  # fmt: skip
+        if row["gt_moving"] is not None:
+            stats["gt_moving"] += int(row["gt_moving"].sum())
         arrays: dict[str, np.ndarray] = {}
         if config.npz:
             arrays = {

@@ -203,20 +203,23 @@ def truth_moving_pixels(truth, world_from_optical: np.ndarray, K: np.ndarray, wi
     return moving.reshape(height, width)
 
 
-def truth_moving_points(truth, frame: int, points_world: np.ndarray) -> np.ndarray:
-    """(N,) bool: LiDAR points of frame ``frame`` (world, after the sweep correction) that lie on a moving object.
+def truth_moving_points(truth, frame: int, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which LiDAR points of frame ``frame`` (world, after the sweep correction) lie on a moving object.
 
     Each point is traced back to the pulse that made it: the TOP lidar's position at the point's firing time
     (the column looking at it, by fixed-point iteration), cast towards the point against the exact world with
     the moving cars at that time; the point is moving when the surface hit belongs to a moving object.
+
+    Returns:
+        moving: (N,) bool; instance: (N,) int32 mesh instance of the surface hit (0: none, or not at the point).
     """
     from rp2build.sources.synthetic.truth import _caster, _mover
 
     a = truth.arrays
     pts = np.asarray(points_world, np.float64).reshape(-1, 3)
     n = pts.shape[0]
-    if n == 0 or a["dynamic_motion"].shape[0] == 0:
-        return np.zeros(n, bool)
+    if n == 0:
+        return np.zeros(n, bool), np.zeros(n, np.int32)
     route = truth.route
     ego = _mover(route, a["ego_motion"][0])
     movers = [_mover(route, row) for row in a["dynamic_motion"]]
@@ -237,8 +240,9 @@ def truth_moving_points(truth, frame: int, points_world: np.ndarray) -> np.ndarr
     dirs = p_local - o_local
     dist = np.linalg.norm(dirs, axis=1)
     dirs /= dist[:, None]
-    objects = np.stack([np.linalg.inv(m.local_from_body(taus)) for m in movers])
-    hits = caster.cast(o_local, dirs, objects, np.arange(n))
-    inst = np.where(hits.hit, caster.instances[np.maximum(hits.triangle, 0)], 0)
+    objects = np.stack([np.linalg.inv(m.local_from_body(taus)) for m in movers]) if movers else None
+    hits = caster.cast(o_local, dirs, objects, np.arange(n) if movers else None)
+    at_point = hits.hit & (np.abs(hits.t - dist) < 0.25)
+    inst = np.where(at_point, caster.instances[np.maximum(hits.triangle, 0)], 0).astype(np.int32)
     moving_instances = a["box_instance"][a["box_moving"]]
-    return np.isin(inst, moving_instances) & (np.abs(hits.t - dist) < 0.25)
+    return np.isin(inst, moving_instances) & (inst > 0), inst

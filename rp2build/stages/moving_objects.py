@@ -1,0 +1,180 @@
+"""Moving objects of a sample (issue 13): per ground-truth point flags, per image masks (used by build-samples).
+
+Inputs: the extract stage's ``boxes.parquet`` (boxes of the planned frames, each with its label time and world
+velocity, :mod:`rp2build.io.boxes`) and ``poses.parquet`` (the images' ``pose_timestamp``).
+
+- A box **moves** when its velocity is known (``track`` or ``speed``) and faster than ``moving_speed_mps``.
+- **Per point** (target frame's LiDAR, its ``vehicle`` frame): the box it lies in, grown by ``box_margin_m``
+  along length, width and top, bottom raised by ``box_ground_clearance_m``
+  (:func:`rp2build.geometry.boxes.points_in_boxes`; the boxes as labelled: they enclose the points as swept).
+- **Per image**: each stored pixel's ray, from the camera at the pixel's capture time, against every box of
+  that frame moved from its label time to that capture time with its own velocity and yaw rate; a pixel is
+  moving when the nearest box its ray meets moves (:func:`rp2build.geometry.boxes.moving_mask`). The masks
+  have no margin. Today every pixel of an image is captured at its ``pose_timestamp`` (global-shutter model);
+  :meth:`SampleBoxes.image_mask` takes per-pixel times and camera centres for the rolling-shutter model.
+
+Convention: every time here is in seconds relative to the image's ``pose_timestamp``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+from rp2build.errors import InputError
+from rp2build.geometry.boxes import Boxes, moving_mask, pixel_rays_optical, points_in_boxes
+from rp2build.geometry.frames import invert_rigid
+from rp2build.io.boxes import FrameBoxes, read_boxes
+
+#: The sample columns this module fills (all null when the segment has no boxes).
+MOVING_COLUMNS: tuple[str, ...] = ("gt_moving", "gt_object_type", "gt_object_id", "object_ids", "moving_mask_target",
+                                   "moving_mask_source", "moving_object_count", "moving_pixel_count")  # fmt: skip
+
+
+def encode_mask(mask: np.ndarray) -> bytes:
+    """(H, W) bool as a lossless 1-bit PNG (decodes to uint8 0 / 255 with ``cv2.IMREAD_UNCHANGED``)."""
+    ok, buf = cv2.imencode(".png", np.where(mask, 255, 0).astype(np.uint8), [cv2.IMWRITE_PNG_BILEVEL, 1])
+    if not ok:
+        raise ValueError("cv2 could not encode the mask")
+    return buf.tobytes()
+
+
+def decode_mask(data: bytes) -> np.ndarray:
+    """(H, W) bool from :func:`encode_mask` bytes."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError("not a PNG mask")
+    return img > 127
+
+
+@dataclass(frozen=True)
+class MovingParams:
+    """The ``[build_samples]`` parameters of this module."""
+
+    moving_speed_mps: float
+    box_margin_m: float
+    box_ground_clearance_m: float
+
+
+class SampleBoxes:
+    """The boxes and image times of one extracted segment; ``None`` columns when the segment has none.
+
+    Args:
+        ext: the segment's extract folder.
+        info: its ``segment.json``.
+        params: thresholds.
+    """
+
+    def __init__(self, ext: Path, info: dict[str, Any], params: MovingParams, segment: str):
+        self.params = params
+        self.segment = segment
+        status = (info.get("boxes") or {}).get("status", "absent")
+        path = ext / "boxes.parquet"
+        self.present = status == "present" and path.is_file()
+        self.frames: dict[int, FrameBoxes] = read_boxes(path, segment) if self.present else {}
+        self.pose_time_s: dict[tuple[int, int], float] = {}
+        if self.present:
+            t = pq.read_table(str(ext / "poses.parquet"), columns=["timestamp_us", "camera", "pose_timestamp_s"])
+            for ts, cam, pt in zip(*(t.column(c).to_pylist() for c in t.column_names), strict=True):
+                self.pose_time_s[(int(ts), int(cam))] = float("nan") if pt is None else float(pt)
+
+    def _frame(self, t: int) -> FrameBoxes | None:
+        return self.frames.get(t)
+
+    def moving(self, fb: FrameBoxes) -> np.ndarray:
+        """(K,) bool: the boxes of a frame that move."""
+        speed = np.linalg.norm(fb.velocity_world_mps, axis=1)
+        return (fb.velocity_source != "none") & (speed > self.params.moving_speed_mps)
+
+    def image_mask(self, t: int, cam: int, K: np.ndarray, width: int, height: int,
+                   world_from_vehicle: np.ndarray, world_from_optical: np.ndarray,
+                   times_s: np.ndarray | float = 0.0,
+                   origins_vehicle_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The moving mask of image ``(t, cam)``.
+
+        Args:
+            K, width, height: the stored image's camera.
+            world_from_vehicle: (4, 4) the frame's ``vehicle_pose`` (the frame of its boxes).
+            world_from_optical: (4, 4) the camera at ``pose_timestamp``.
+            times_s: capture time of every stored pixel ((H*W,) row-major) or one for all, relative to the
+                image's ``pose_timestamp``.
+            origins_vehicle_m: (H*W, 3) camera centre of every pixel at its capture time (frame's ``vehicle``);
+                None: the camera at ``pose_timestamp``.
+
+        Returns:
+            mask: (H, W) bool; visible_moving: (K,) bool, moving boxes that cover at least one pixel.
+        """
+        fb = self._frame(t)
+        if fb is None or len(fb) == 0:
+            return np.zeros((height, width), bool), np.zeros(0, bool)
+        pose_time = self.pose_time_s.get((t, cam), float("nan"))
+        if not np.isfinite(pose_time):
+            raise InputError(f"poses.parquet: no pose_timestamp for frame {t} camera {cam}", segment=self.segment)
+        vehicle_from_optical = invert_rigid(world_from_vehicle) @ world_from_optical
+        dirs = pixel_rays_optical(K, width, height) @ vehicle_from_optical[:3, :3].T
+        origins = vehicle_from_optical[:3, 3] if origins_vehicle_m is None else origins_vehicle_m
+        rot = world_from_vehicle[:3, :3]
+        velocity = fb.velocity_world_mps @ rot  # world axes -> the frame's vehicle axes
+        box_time = (t - pose_time * 1e6) / 1e6 + fb.time_offset_s
+        moving = self.moving(fb)
+        boxes = Boxes(fb.center_m, fb.size_m, fb.heading_rad)
+        mask, box = moving_mask(origins, dirs, times_s, boxes, box_time, velocity, fb.yaw_rate_radps, moving)
+        seen = np.zeros(len(fb), bool)
+        seen[np.unique(box[mask])] = True
+        return mask.reshape(height, width), seen & moving
+
+    def columns(self, t: int, s: int, cam: int, points_optical: np.ndarray, optical_t_from_vehicle: np.ndarray,
+                K: np.ndarray, width: int, height: int, world_from_vehicle_t: np.ndarray,
+                world_from_optical_t: np.ndarray, world_from_vehicle_s: np.ndarray | None,
+                world_from_optical_s: np.ndarray) -> dict[str, Any]:  # fmt: skip
+        """The :data:`MOVING_COLUMNS` of one sample (every value None when the segment has no boxes).
+
+        Args:
+            points_optical: (M, 3) the ground-truth points in the target ``optical`` frame.
+            optical_t_from_vehicle: (4, 4) target optical from the target frame's ``vehicle`` frame.
+            world_from_vehicle_t, world_from_vehicle_s: ``vehicle_pose`` of the target and source frames.
+            world_from_optical_t, world_from_optical_s: the cameras at their ``pose_timestamp``.
+        """
+        if not self.present:
+            return dict.fromkeys(MOVING_COLUMNS)
+        fb = self._frame(t)
+        m = points_optical.shape[0]
+        if fb is None or len(fb) == 0:
+            box = np.full(m, -1, np.int64)
+            ids: list[str] = []
+            types = np.zeros(0, np.int8)
+            moving = np.zeros(0, bool)
+        else:
+            vehicle_from_optical = invert_rigid(optical_t_from_vehicle)
+            pts = points_optical @ vehicle_from_optical[:3, :3].T + vehicle_from_optical[:3, 3]
+            box = points_in_boxes(pts, Boxes(fb.center_m, fb.size_m, fb.heading_rad), self.params.box_margin_m,
+                                  self.params.box_ground_clearance_m)  # fmt: skip
+            ids = [str(x) for x in fb.object_id]
+            types = fb.object_type
+            moving = self.moving(fb)
+        has = box >= 0
+        gt_moving = np.zeros(m, np.int8)
+        gt_moving[has] = moving[box[has]]
+        gt_type = np.zeros(m, np.int8)
+        gt_type[has] = types[box[has]]
+        mask_t, seen = self.image_mask(t, cam, K, width, height, world_from_vehicle_t, world_from_optical_t)
+        if world_from_vehicle_s is not None:
+            mask_s, _ = self.image_mask(s, cam, K, width, height, world_from_vehicle_s, world_from_optical_s)
+            source = encode_mask(mask_s)
+        else:
+            source = None
+        return {
+            "gt_moving": gt_moving,
+            "gt_object_type": gt_type,
+            "gt_object_id": box.astype(np.int32),
+            "object_ids": ids,
+            "moving_mask_target": encode_mask(mask_t),
+            "moving_mask_source": source,
+            "moving_object_count": int(seen.sum()),
+            "moving_pixel_count": int(mask_t.sum()),
+        }
