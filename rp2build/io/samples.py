@@ -197,6 +197,9 @@ def _column_values(column: pa.ChunkedArray) -> list[Any]:
     if pa.types.is_list(typ) or pa.types.is_large_list(typ):
         offsets = arr.offsets.to_numpy()
         values = arr.values.to_numpy(zero_copy_only=False)
+        if arr.null_count:  # null rows of a nullable list column stay None
+            valid = arr.is_valid().to_numpy(zero_copy_only=False)
+            return [values[offsets[i] : offsets[i + 1]] if valid[i] else None for i in range(len(arr))]
         return [values[offsets[i] : offsets[i + 1]] for i in range(len(arr))]
     return arr.to_pylist()
 

@@ -119,6 +119,18 @@ def run(config: MakeSplitsConfig) -> int:
         if seg in segments:
             segments[seg]["skipped"] = dict(sorted(c.items()))
     failed = _failures(out)
+    # Labelled boxes (issue 13): segments with and without them (and why), where box velocities came from.
+    boxes: Counter = Counter()
+    for (_split, seg), info in extract_done.items():
+        b = info.get("boxes") or {"status": "absent", "reason": "extracted_without_boxes"}
+        if b.get("status") == "present":
+            boxes["segments_with_boxes"] += 1
+            for source, n in (b.get("velocity") or {}).items():
+                boxes[f"velocity_{source}"] += int(n)
+        else:
+            boxes[f"segments_without_boxes:{b.get('reason')}"] += 1
+        if seg in segments:
+            segments[seg]["boxes"] = b
 
     configs = {}
     for stage in (*STAGES, "make_splits"):
@@ -141,6 +153,7 @@ def run(config: MakeSplitsConfig) -> int:
             "segments": {k: dict(sorted(v.items())) for k, v in sorted(segment_counts.items())},
             "skipped": dict(sorted(skipped.items())),
             "failed_segments": len(failed),
+            "boxes": dict(sorted(boxes.items())),
         },
         "segments": dict(sorted(segments.items())),
         "failed": failed,

@@ -92,7 +92,7 @@ def moving_figures(root: Path, out: Path) -> Figures:
             # Masks against the truth moving-box pixels at the capture time.
             for key, frame, ious in (("moving_mask_target", i, fig.iou_target), ("moving_mask_source", j,
                                                                                   fig.iou_source)):  # fmt: skip
-                want = truth_moving_pixels(truth, truth.world_from_optical(frame, cam), K, W, H,
+                want = truth_moving_pixels(truth, frame, truth.world_from_optical(frame, cam), K, W, H,
                                            truth.camera_pose_timestamp_s(cam)[frame])  # fmt: skip
                 got = decode_mask(row[key])
                 if key == "moving_mask_target" and want.any():

@@ -13,7 +13,10 @@ a moving car are left out of the label (they are in the truth).
 Truth (``box_*`` arrays of the truth ``.npz``, B boxes): ``box_instance`` (B,) int32 mesh instance,
 ``box_type`` (B,) int8 Waymo object type, ``box_center_body_m``, ``box_size_m`` (B, 3) the bounds' centre and
 size in the body frame, ``box_local_from_body`` (B, 4, 4) pose of static objects (``local``), ``box_dynamic``
-(B,) int32 index into ``dynamic_motion`` (-1 for static objects), ``box_moving`` (B,) bool.
+(B,) int32 index into ``dynamic_motion`` (-1 for static objects), ``box_moving`` (B,) bool,
+``box_labelled`` (F, B) bool: the box has a ``lidar_box`` row in frame ``f`` (within :data:`LABEL_RANGE_M`; filled
+by :func:`lidar_box_rows` as the frames are written). The truth of a frame is about its labelled objects only
+(a moving car beyond the label range is not an object the builder can know).
 :func:`truth_moving_pixels` and :func:`truth_moving_points` answer, from these arrays and the exact motions,
 which pixels of an image and which LiDAR points belong to moving objects. Nothing here imports the builder.
 """
@@ -78,6 +81,7 @@ def box_truth_arrays(drive) -> dict[str, np.ndarray]:
         "box_local_from_body": np.array(pose, np.float64).reshape(-1, 4, 4),
         "box_dynamic": np.array(dyn, np.int32),
         "box_moving": np.array(moving, bool),
+        "box_labelled": np.zeros((drive.spec.frames, len(inst)), bool),
     }
 
 
@@ -96,7 +100,7 @@ def lidar_box_rows(drive, frame, segment: str, boxes: dict[str, np.ndarray]) -> 
         drive: the :class:`.drive.Drive`.
         frame: the frame (its ``vehicle_pose`` and TOP sweep labels are used).
         segment: the segment name.
-        boxes: :func:`box_truth_arrays` of the drive.
+        boxes: :func:`box_truth_arrays` of the drive (its ``box_labelled`` row of this frame is filled in).
     """
     tau_frame = drive.tau_s(frame.timestamp_us)
     tau_pose = tau_frame + VEHICLE_POSE_OFFSET_S
@@ -119,6 +123,7 @@ def lidar_box_rows(drive, frame, segment: str, boxes: dict[str, np.ndarray]) -> 
             tau = tau_frame + sweep_fraction_of_azimuth(float(np.arctan2(c_veh[1], c_veh[0]))) * SWEEP_S
         if np.hypot(c_veh[0], c_veh[1]) > LABEL_RANGE_M:
             continue
+        boxes["box_labelled"][frame.index, b] = True
         x_veh = vehicle_from_local[:3, :3] @ lfb[:3, 0]
         if k >= 0:
             v_local = drive.world.dynamic[k].mover.linear_velocity(tau)[0]
@@ -171,12 +176,13 @@ def _slab_entry(o: np.ndarray, d: np.ndarray, half: np.ndarray) -> np.ndarray:
     return np.where((near <= far) & (far > 0), np.maximum(near, 0.0), np.inf)
 
 
-def truth_moving_pixels(truth, world_from_optical: np.ndarray, K: np.ndarray, width: int, height: int,
+def truth_moving_pixels(truth, frame: int, world_from_optical: np.ndarray, K: np.ndarray, width: int, height: int,
                         time_s: np.ndarray | float) -> np.ndarray:  # fmt: skip
     """(height, width) bool: pixels whose ray meets a moving object's box first, every object at its exact pose.
 
     Args:
         truth: a :class:`.truth.SegmentTruth` (with the ``box_*`` arrays).
+        frame: the frame whose labelled objects take part.
         world_from_optical: (4, 4) camera pose (undistorted pinhole ``K``, pixel centres at integers).
         time_s: epoch seconds of every pixel ((height, width) array) or one time for all.
     """
@@ -193,7 +199,7 @@ def truth_moving_pixels(truth, world_from_optical: np.ndarray, K: np.ndarray, wi
     for tau in np.unique(times).tolist():
         sel = np.flatnonzero(times == tau)
         lfb = _local_from_bodies(pose, a, truth.tau_s(tau))
-        for b in range(lfb.shape[0]):
+        for b in np.flatnonzero(a["box_labelled"][frame]):
             o = (origin - lfb[b, :3, 3]) @ lfb[b, :3, :3] - a["box_center_body_m"][b]
             d = dirs[sel] @ lfb[b, :3, :3]
             t = _slab_entry(np.broadcast_to(o, d.shape), d, a["box_size_m"][b] / 2)
@@ -244,5 +250,5 @@ def truth_moving_points(truth, frame: int, points_world: np.ndarray) -> tuple[np
     hits = caster.cast(o_local, dirs, objects, np.arange(n) if movers else None)
     at_point = hits.hit & (np.abs(hits.t - dist) < 0.25)
     inst = np.where(at_point, caster.instances[np.maximum(hits.triangle, 0)], 0).astype(np.int32)
-    moving_instances = a["box_instance"][a["box_moving"]]
+    moving_instances = a["box_instance"][a["box_moving"] & a["box_labelled"][frame]]
     return np.isin(inst, moving_instances) & (inst > 0), inst
