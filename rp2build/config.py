@@ -271,6 +271,8 @@ class VerifyConfig:
     image_tol: float = _f(0.01, "stored warped image against the source warped by the stored H: mean |diff| (0..1)")
     check_images: bool = _f(True, "decode the images: sizes, and the warped image against the stored H")
     max_failures: int = _f(20, "print at most this many failures (all are counted)")
+    moving_mask_dilate_px: int = _f(2, "moving objects: grow moving_mask_target by this before testing the points")
+    moving_outside_tol: float = _f(0.05, "moving objects: largest fraction of moving points outside the grown mask")
 
 
 def _toml(path: str | Path) -> dict[str, Any]:

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
@@ -30,26 +29,12 @@ from rp2build.errors import InputError
 from rp2build.geometry.boxes import Boxes, moving_mask, pixel_rays_optical, points_in_boxes
 from rp2build.geometry.frames import invert_rigid
 from rp2build.io.boxes import FrameBoxes, read_boxes
+from rp2build.io.masks import decode_mask, encode_mask
 
 #: The sample columns this module fills (all null when the segment has no boxes).
 MOVING_COLUMNS: tuple[str, ...] = ("gt_moving", "gt_object_type", "gt_object_id", "object_ids", "moving_mask_target",
                                    "moving_mask_source", "moving_object_count", "moving_pixel_count")  # fmt: skip
-
-
-def encode_mask(mask: np.ndarray) -> bytes:
-    """(H, W) bool as a lossless 1-bit PNG (decodes to uint8 0 / 255 with ``cv2.IMREAD_UNCHANGED``)."""
-    ok, buf = cv2.imencode(".png", np.where(mask, 255, 0).astype(np.uint8), [cv2.IMWRITE_PNG_BILEVEL, 1])
-    if not ok:
-        raise ValueError("cv2 could not encode the mask")
-    return buf.tobytes()
-
-
-def decode_mask(data: bytes) -> np.ndarray:
-    """(H, W) bool from :func:`encode_mask` bytes."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError("not a PNG mask")
-    return img > 127
+__all__ = ["MOVING_COLUMNS", "MovingParams", "SampleBoxes", "decode_mask", "encode_mask"]
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ from rp2build.io.atomic import read_json
 from rp2build.io.samples import IMAGE_COLUMNS, decode_image, iter_row_groups, open_shard, table_rows
 from rp2build.scenes import SCENES
 from rp2build.sources.records import CAMERA_NAMES, SEMANTIC_CLASSES
+from rp2build.stages.verify_moving import check_moving
 from schemas import SAMPLE_SCHEMA, validate_table
 
 #: Manifest name of each Waymo split folder (as make-splits writes them).
@@ -271,6 +272,7 @@ def _check_row(row: dict[str, Any], split: str, segment: str, config: VerifyConf
                                      f"{config.warp_sample_tol:g}: the homography does not align the road")
     if config.check_images:
         check_images(row, config, report, sid)
+    check_moving(row, config, report, sid)  # issue 13: moving objects and LiDAR returns
     return sid
 
 

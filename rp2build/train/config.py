@@ -54,6 +54,9 @@ class TrainConfig:
         "points", "points: gamma sampled bilinearly at every ground-truth point; cells: the nearest point per cell"
     )
     weight_photo: float = _f(1.0, "lambda_p: photometric loss between I_t and I_s^w sampled at p_t + u_res")
+    exclude_moving: bool = _f(
+        True, "photometric loss: leave out target pixels on moving objects (where the shards have masks)"
+    )
     weight_smooth: float = _f(0.05, "lambda_sm: second-order edge-aware smoothness of u_res (pixels)")
     ssim_alpha: float = _f(0.85, "alpha of the photometric loss: alpha (1 - SSIM) / 2 + (1 - alpha) L1")
     smooth_beta: float = _f(10.0, "beta of the edge weights exp(-beta |grad I_t|) of the smoothness loss")

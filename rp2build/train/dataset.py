@@ -27,6 +27,7 @@ import pyarrow as pa
 import torch
 
 from rp2build.errors import InputError, ShapeError
+from rp2build.io.masks import decode_mask
 from rp2build.io.samples import decode_image, open_shard, table_rows
 
 #: Columns the trainer and the evaluation read (``image_source`` and the QA columns are left in the shard).
@@ -35,10 +36,12 @@ TRAIN_COLUMNS: tuple[str, ...] = (
     "target_from_source", "homography", "plane_normal_source", "plane_normal_target", "camera_height_source_m",
     "camera_height_target_m", "gt_u_px", "gt_v_px", "gt_depth_m", "gt_height_m", "gt_gamma",
 )  # fmt: skip
+#: Read when the shard has them (issue 13: moving objects); absent columns come back as None.
+OPTIONAL_COLUMNS: tuple[str, ...] = ("gt_moving", "moving_mask_target")
 
 #: Keys of a decoded sample that :func:`collate` keeps as lists (one entry per sample) instead of stacking.
 LIST_KEYS: frozenset[str] = frozenset(
-    {"sample_id", "segment", "scene", "points_uv", "points_gamma", "points_depth", "points_height"}
+    {"sample_id", "segment", "scene", "points_uv", "points_gamma", "points_depth", "points_height", "points_moving"}
 )
 
 
@@ -130,13 +133,16 @@ class ShardReader:
         key = (shard, group)
         table = self._groups.get(key)
         if table is None:
-            table = self._file(shard).read_row_group(group, columns=self.columns)
+            pf = self._file(shard)
+            names = set(pf.schema_arrow.names)
+            table = pf.read_row_group(group, columns=[c for c in self.columns if c in names])
             self._groups[key] = table
             while len(self._groups) > self.cached_row_groups:
                 self._groups.popitem(last=False)
         else:
             self._groups.move_to_end(key)
-        return next(table_rows(table.slice(offset, 1)))
+        row = next(table_rows(table.slice(offset, 1)))
+        return {**dict.fromkeys(self.columns), **row}
 
 
 def scale_matrix(width: int, height: int, new_width: int, new_height: int) -> np.ndarray:
@@ -232,7 +238,7 @@ class ParallaxDataset(torch.utils.data.Dataset):
         self.entries = read_manifest(self.data_dir, split)
         if limit > 0:
             self.entries = self.entries[:limit]
-        self.reader = ShardReader(self.data_dir, TRAIN_COLUMNS)
+        self.reader = ShardReader(self.data_dir, (*TRAIN_COLUMNS, *OPTIONAL_COLUMNS))
         self.cache = cache
         self.transform_rows = transform_rows
         self._cache: dict[int, dict[str, Any]] = {}
@@ -286,6 +292,9 @@ class ParallaxDataset(torch.utils.data.Dataset):
             "segment": row["segment"],
             "scene": row["scene"],
             "full_size": (width, height),
+            # Moving objects (issue 13): None when the shard has no masks.
+            "moving_mask": None if row.get("moving_mask_target") is None else decode_mask(row["moving_mask_target"]),
+            "points_moving": None if row.get("gt_moving") is None else np.asarray(row["gt_moving"]) == 1,
         }
         if self.cache:
             self._cache[index] = out
@@ -328,7 +337,23 @@ class ParallaxDataset(torch.utils.data.Dataset):
             "segment": d["segment"],
             "scene": d["scene"],
             "full_size": torch.tensor([width, height], dtype=torch.int64),
+            "static_mask": torch.from_numpy(static_cells(d["moving_mask"], w, h)[None]),
+            "points_moving": d["points_moving"],
         }
+
+
+def static_cells(moving_mask: np.ndarray | None, width: int, height: int) -> np.ndarray:
+    """(height, width) float32: 1 on cells of the reduced image that no moving pixel touches, 0 elsewhere.
+
+    Args:
+        moving_mask: (H, W) bool at the stored size, or None (no mask: every cell static).
+    """
+    if moving_mask is None:
+        return np.ones((height, width), np.float32)
+    m = moving_mask.astype(np.float32)
+    if m.shape != (height, width):
+        m = cv2.resize(m, (width, height), interpolation=cv2.INTER_AREA)
+    return (m <= 0.0).astype(np.float32)
 
 
 def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -130,8 +130,13 @@ class Evaluation:
         return self.groups[name]
 
     def add(self, scene: str, uv_px: np.ndarray, gamma: np.ndarray, K: np.ndarray, n_t: np.ndarray, d_t: float,
-            gt_depth: np.ndarray, gt_height: np.ndarray, gt_gamma: np.ndarray) -> None:  # fmt: skip
-        """One sample: gamma predicted at its ground-truth points (N,), its plane and camera."""
+            gt_depth: np.ndarray, gt_height: np.ndarray, gt_gamma: np.ndarray,
+            moving: np.ndarray | None = None) -> None:  # fmt: skip
+        """One sample: gamma predicted at its ground-truth points (N,), its plane and camera.
+
+        ``moving`` (N,) bool (``gt_moving``; None when the shard has no boxes) also files the points into the
+        ``static`` and ``moving`` groups (overall and per scene).
+        """
         c = self.config
         gt_depth = np.asarray(gt_depth, np.float64)
         ok = np.isfinite(gt_depth) & (gt_depth > c.min_depth_m) & (gt_depth < c.max_depth_m)
@@ -143,11 +148,27 @@ class Evaluation:
                 depth, height, gamma)  # fmt: skip
         self._group("overall").add(*args)
         self._group(f"scene:{scene}").add(*args)
+        if moving is not None:
+            mov = np.asarray(moving, bool)[ok]
+            for part, sel in (("static", ~mov), ("moving", mov)):
+                if sel.any():
+                    sub = tuple(a[sel] for a in args)
+                    self._group(f"{part}").add(*sub)
+                    self._group(f"{part}:scene:{scene}").add(*sub)
 
     def result(self) -> dict[str, Any]:
         overall = self._group("overall").result()
         scenes = {k.split(":", 1)[1]: g.result() for k, g in sorted(self.groups.items()) if k.startswith("scene:")}
-        return {"overall": overall, "scenes": scenes}
+        out = {"overall": overall, "scenes": scenes}
+        # Issue 13: the same metrics on static and on moving ground-truth points (where the shards flag them).
+        for part in ("static", "moving"):
+            if part in self.groups:
+                out[part] = {
+                    "overall": self.groups[part].result(),
+                    "scenes": {k.split(":", 2)[2]: g.result() for k, g in sorted(self.groups.items())
+                               if k.startswith(f"{part}:scene:")},
+                }  # fmt: skip
+        return out
 
 
 def _points(row: dict[str, Any]) -> np.ndarray:
@@ -207,12 +228,13 @@ def _row_fields(row: dict[str, Any]) -> dict[str, Any]:
         return {
             "scene": row["scene"], "uv": row["points_uv"], "K": row["K_full"].numpy(),
             "n_t": row["n_t"].double().numpy(), "d_t": float(row["d_t"]), "depth": row["points_depth"],
-            "height": row["points_height"], "gamma": row["points_gamma"],
+            "height": row["points_height"], "gamma": row["points_gamma"], "moving": row.get("points_moving"),
         }  # fmt: skip
     return {
         "scene": row["scene"], "uv": _points(row), "K": np.asarray(row["intrinsics"], np.float64).reshape(3, 3),
         "n_t": np.asarray(row["plane_normal_target"], np.float64), "d_t": float(row["camera_height_target_m"]),
         "depth": row["gt_depth_m"], "height": row["gt_height_m"], "gamma": row["gt_gamma"],
+        "moving": None if row.get("gt_moving") is None else np.asarray(row["gt_moving"]) == 1,
     }  # fmt: skip
 
 
@@ -255,7 +277,7 @@ def evaluate(config: EvalConfig, predictions: Callable[..., Any] | None = None) 
     for row, gamma in stream:
         f = _row_fields(row)
         ev.add(f["scene"], f["uv"], np.asarray(gamma, np.float64), f["K"], f["n_t"], f["d_t"],
-               f["depth"], f["height"], f["gamma"])  # fmt: skip
+               f["depth"], f["height"], f["gamma"], f["moving"])  # fmt: skip
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -336,7 +358,18 @@ def markdown_report(reports: list[dict[str, Any]]) -> str:
     scenes = sorted({s for rep in reports for s in rep["scenes"]})
     for scene in scenes:
         parts += [f"## {scene}\n", markdown_table(*table_rows(reports, scene))]
+    for part in ("static", "moving"):  # issue 13: ground-truth points off and on moving objects
+        sub = part_reports(reports, part)
+        if sub:
+            parts += [f"## {part} points, overall\n", markdown_table(*table_rows(sub))]
+            for scene in sorted({s for rep in sub for s in rep["scenes"]}):
+                parts += [f"## {part} points, {scene}\n", markdown_table(*table_rows(sub, scene))]
     return "\n".join(parts)
+
+
+def part_reports(reports: list[dict[str, Any]], part: str) -> list[dict[str, Any]]:
+    """The ``static`` or ``moving`` sub-reports (same layout as a report) of the reports that have one."""
+    return [{"name": rep["name"], **rep[part]} for rep in reports if part in rep]
 
 
 def run(config: EvalConfig) -> int:
@@ -345,6 +378,11 @@ def run(config: EvalConfig) -> int:
     header, rows = table_rows([report])
     for scene in report["scenes"]:
         rows += [[f"  {scene}", *table_rows([report], scene)[1][0][1:]]]
+    for name in ("static", "moving"):
+        for sub in part_reports([report], name):
+            rows += [[f"{name} points", *table_rows([sub])[1][0][1:]]]
+            for scene in sub["scenes"]:
+                rows += [[f"  {name} {scene}", *table_rows([sub], scene)[1][0][1:]]]
     print(text_table(header, rows), end="")
     out_dir = Path(config.out_dir) if config.out_dir else Path(config.data) / "eval" / config.split
     print(f"wrote {out_dir / (report['name'] + '.json')} and .md")

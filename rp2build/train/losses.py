@@ -175,6 +175,7 @@ class LossWeights:
     beta: float = 10.0
     gamma_clip: float = 1.0
     sparse_at: str = "points"  # "points": every point, bilinear (sparse_l1_points); "cells": the dense maps
+    exclude_moving: bool = True  # photometric loss: leave out target cells a moving object covers (issue 13)
 
 
 def total_loss(gamma: torch.Tensor, batch: dict, weights: LossWeights) -> dict[str, torch.Tensor]:
@@ -187,6 +188,8 @@ def total_loss(gamma: torch.Tensor, batch: dict, weights: LossWeights) -> dict[s
     target, warped = batch["image_target"], batch["image_source_warped"]
     K, T, d_s, H = batch["K"], batch["T"], batch["d_s"], batch["H"]
     recon, valid, flow = reconstruct(warped, g, K, T, d_s, H)
+    if weights.exclude_moving and "static_mask" in batch:  # moving objects break the static-scene model
+        valid = valid * batch["static_mask"].to(valid.dtype)
     err = photometric_error(target, torch.nan_to_num(recon), weights.alpha)
     photo = (err * valid).sum() / valid.sum().clamp(min=1.0)
     smooth = smoothness_loss(flow, target, weights.beta)

@@ -65,6 +65,7 @@ def loss_weights(config: TrainConfig) -> LossWeights:
         beta=config.smooth_beta,
         gamma_clip=config.gamma_clip,
         sparse_at=config.sparse_at,
+        exclude_moving=config.exclude_moving,
     )
 
 

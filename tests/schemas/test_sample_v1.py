@@ -94,8 +94,10 @@ def one_row():
 
 def test_version_and_columns_follow_samples_md():
     assert SCHEMA_VERSION == 1
-    assert SAMPLE_SCHEMA.names == [name for name, _ in EXPECTED]
-    for field, (name, typ) in zip(SAMPLE_SCHEMA, EXPECTED, strict=True):
+    assert SAMPLE_SCHEMA.names[: len(EXPECTED)] == [name for name, _ in EXPECTED]
+    # Issue 13: the moving-object and LiDAR-return columns follow, optional and nullable.
+    assert all(SAMPLE_SCHEMA.field(n).nullable for n in SAMPLE_SCHEMA.names[len(EXPECTED) :])
+    for field, (name, typ) in zip(list(SAMPLE_SCHEMA)[: len(EXPECTED)], EXPECTED, strict=True):
         assert field.type == typ, name
         assert field.nullable == (name in {"time_of_day", "location", "weather"}), name
         assert field.metadata[b"doc"].decode().strip(), name
