@@ -78,7 +78,7 @@ _COLUMNS: tuple[tuple[str, pa.DataType, str], ...] = (
 )
 
 #: Columns a shard may lack (written from issue 13 on); when present they must have their type. All nullable.
-_OPTIONAL = frozenset({"gt_moving", "gt_object_type", "gt_object_id", "object_ids", "gt_return",
+OPTIONAL_COLUMNS = _OPTIONAL = frozenset({"gt_moving", "gt_object_type", "gt_object_id", "object_ids", "gt_return",
                        "moving_mask_target", "moving_mask_source", "moving_object_count", "moving_pixel_count"})
 _NULLABLE = _NULLABLE | _OPTIONAL
 

@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 from rp2build.errors import SchemaError, ShapeError
 from rp2build.io.atomic import atomic_path
 from schemas import SAMPLE_SCHEMA, validate_table
+from schemas.sample_v1 import OPTIONAL_COLUMNS
 
 #: Columns holding encoded images: uncompressed, no dictionary, no statistics.
 IMAGE_COLUMNS: tuple[str, ...] = ("image_target", "image_source", "image_source_warped")
@@ -56,7 +57,8 @@ def rows_to_table(rows: Sequence[Mapping[str, Any]], schema: pa.Schema = SAMPLE_
     arrays = []
     for field in schema:
         try:
-            values = [row[field.name] for row in rows]
+            optional = field.name in OPTIONAL_COLUMNS  # absent from a row: null
+            values = [row.get(field.name) if optional else row[field.name] for row in rows]
         except KeyError as exc:
             raise SchemaError(f"sample row: column {field.name!r} is missing") from exc
         try:

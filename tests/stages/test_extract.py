@@ -53,12 +53,13 @@ def test_every_segment_gets_the_contract_files(synth_root, extracted):
     assert read_json(extracted / "extract" / "_CONFIG.json")["input"] == str(synth_root)
     for unit in found:
         assert sorted(p.name for p in unit.iterdir()) == sorted(
-            [MARKER, "segment.json", "poses.parquet", "images.parquet", "lidar.parquet"]
+            [MARKER, "segment.json", "poses.parquet", "images.parquet", "lidar.parquet", "boxes.parquet"]
         )
         info = read_json(unit / "segment.json")
         marker = read_json(unit / MARKER)
         assert info["segment"] == unit.name and info["split"] == unit.parent.name
-        assert set(marker["bytes"]) == {"segment.json", "poses.parquet", "images.parquet", "lidar.parquet"}
+        assert set(marker["bytes"]) == {"segment.json", "poses.parquet", "images.parquet", "lidar.parquet",
+                                        "boxes.parquet"}  # fmt: skip
         assert all(marker["bytes"][f] == (unit / f).stat().st_size for f in marker["bytes"])
         assert marker["frames"] == 8 and marker["pairs"] == 7 and marker["skipped"] == {}
 

@@ -129,3 +129,48 @@ def test_malformed_lidar_box_raises_one_clear_error(moving_root, tmp_path, damag
     with pytest.raises(InputError) as err:
         read_lidar_boxes(_segment(root))
     assert str(path) in str(err.value) and "lidar_box" in str(err.value)
+
+
+def _moving_rows(out):
+    shard = sorted((out / "samples").glob("*/*.parquet"))[0]
+    return [row for row in iter_sample_rows(shard) if row["moving_pixel_count"] > 0]
+
+
+def test_verify_accepts_the_build_and_checks_the_moving_columns(moving_out, tmp_path):
+    from rp2build.config import VerifyConfig
+    from rp2build.stages import verify
+    from rp2build.stages.verify_moving import check_moving
+
+    out = tmp_path / "out"
+    shutil.copytree(moving_out, out)
+    assert make_splits.run(MakeSplitsConfig(out=str(out))) == 0
+    report = verify.verify(VerifyConfig(out=str(out), check_images=False))
+    assert report.ok, report.failures[:3]
+    assert report.counts["samples_with_boxes"] == 10
+    worst = report.worst["moving: flagged points outside the target mask (fraction)"][0]
+    assert worst <= 0.05
+
+    config = VerifyConfig(out=str(out))
+    row = _moving_rows(out)[0]
+
+    def failures(change):
+        bad = dict(row)
+        change(bad)
+        rep = verify.Report()
+        check_moving(bad, config, rep, "x")
+        return [m for _, check, m in rep.failures if check == "moving"]
+
+    assert failures(lambda r: None) == []
+    assert failures(lambda r: r.update(moving_pixel_count=r["moving_pixel_count"] + 1))
+    assert failures(lambda r: r.update(moving_mask_target=None))  # partly null
+    assert failures(lambda r: r.update(gt_return=np.full(len(r["gt_u_px"]), 3, np.int8)))
+    # Flag every point that lies in no object as moving: far from the mask, and without an object.
+    assert failures(lambda r: r.update(gt_moving=np.ones(len(r["gt_u_px"]), np.int8)))
+
+    def shift_mask(r):
+        from rp2build.io.masks import decode_mask, encode_mask
+
+        m = decode_mask(r["moving_mask_target"])
+        r["moving_mask_target"] = encode_mask(np.roll(m, m.shape[1] // 2, axis=1))
+
+    assert any("outside" in m for m in failures(shift_mask))
