@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from rp2build.errors import ShapeError
@@ -169,29 +170,44 @@ def ray_box_distances(
     yaw_rate = as_array("yaw_rate_radps", yaw_rate_radps, (k,))
     out = np.full((n, k), np.inf)
     for j in range(k):
-        dt = times - t_box[j]
-        center = boxes.center_m[j] + dt[:, None] * vel[j]
-        heading = boxes.heading_rad[j] + dt * yaw_rate[j]
-        o = to_box_coordinates(orig, center, heading)
-        cos, sin = np.cos(heading), np.sin(heading)
+        out[:, j] = _entry(orig, dirs, times - t_box[j], boxes.center_m[j], boxes.size_m[j], boxes.heading_rad[j],
+                           vel[j], yaw_rate[j])  # fmt: skip
+    return out
+
+
+def _entry(orig: np.ndarray, dirs: np.ndarray, dt: np.ndarray, center: np.ndarray, size: np.ndarray,
+           heading: float, vel: np.ndarray, yaw_rate: float) -> np.ndarray:  # fmt: skip
+    """(N,) entry parameter of rays (N, 3) from ``orig`` ((N, 3) or (3,)) into one moving box (inf: miss)."""
+    if np.all(dt == dt.flat[0]):  # one time for every ray (a global shutter): one box pose
+        dt0 = float(dt.flat[0])
+        c = center + dt0 * vel
+        h = heading + dt0 * yaw_rate
+        cos, sin = np.cos(h), np.sin(h)
+        rot = np.array([[cos, sin, 0.0], [-sin, cos, 0.0], [0.0, 0.0, 1.0]])  # box_from_frame
+        o = np.einsum("ij,...j->...i", rot, np.asarray(orig) - c)
+        d = np.einsum("ij,nj->ni", rot, dirs)
+    else:
+        c = center + dt[:, None] * vel
+        h = heading + dt * yaw_rate
+        o = to_box_coordinates(np.broadcast_to(orig, dirs.shape), c, h)
+        cos, sin = np.cos(h), np.sin(h)
         d = np.stack([cos * dirs[:, 0] + sin * dirs[:, 1], -sin * dirs[:, 0] + cos * dirs[:, 1], dirs[:, 2]], -1)
-        half = boxes.size_m[j] / 2.0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / d
-            t1 = (-half - o) * inv
-            t2 = (half - o) * inv
-        lo = np.minimum(t1, t2)
-        hi = np.maximum(t1, t2)
-        # A ray parallel to a slab: inside it for every t (o within) or never.
-        parallel = d == 0.0
-        within = np.abs(o) <= half
+    half = size / 2.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t1 = (-half - o) * inv
+        t2 = (half - o) * inv
+    lo = np.minimum(t1, t2)
+    hi = np.maximum(t1, t2)
+    # A ray parallel to a slab: inside it for every t (o within) or never (NaN from 0 * inf lands here too).
+    parallel = d == 0.0
+    if parallel.any():
+        within = np.broadcast_to(np.abs(o) <= half, parallel.shape)
         lo = np.where(parallel, np.where(within, -np.inf, np.inf), lo)
         hi = np.where(parallel, np.where(within, np.inf, -np.inf), hi)
-        t_in = lo.max(axis=1)
-        t_out = hi.min(axis=1)
-        hit = (t_in <= t_out) & (t_out > 0.0)
-        out[hit, j] = np.maximum(t_in[hit], 0.0)
-    return out
+    t_in = lo.max(axis=1)
+    t_out = hi.min(axis=1)
+    return np.where((t_in <= t_out) & (t_out > 0.0), np.maximum(t_in, 0.0), np.inf)
 
 
 def moving_mask(
@@ -203,12 +219,14 @@ def moving_mask(
     velocity_mps: np.ndarray,
     yaw_rate_radps: np.ndarray,
     moving: np.ndarray,
+    candidates: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which rays see a moving box first: the moving-object mask of an image, one ray per stored pixel.
 
     Every box takes part (a parked car in front of a moving one hides it); other occluders (buildings, poles)
     are not modelled, as in Waymo's camera-synced boxes. Arguments as :func:`ray_box_distances`, plus
-    ``moving`` (K,) bool.
+    ``moving`` (K,) bool and optionally ``candidates``: per box the indices of the only rays that can meet it
+    (:func:`pinhole_candidates`; None: every ray is tested against every box).
 
     Returns:
         mask: (N,) bool, the nearest box hit by the ray is moving.
@@ -220,11 +238,103 @@ def moving_mask(
     n = np.asarray(directions).shape[0]
     if len(boxes) == 0:
         return np.zeros(n, bool), np.full(n, -1, np.int64)
-    t = ray_box_distances(origins_m, directions, times_s, boxes, box_time_s, velocity_mps, yaw_rate_radps)
-    nearest = np.argmin(t, axis=1)
-    hit = np.isfinite(t[np.arange(n), nearest])
-    box = np.where(hit, nearest, -1)
-    return hit & mov[nearest], box
+    dirs = as_array("directions", directions, (n, 3))
+    orig = np.asarray(origins_m, np.float64)
+    times = np.broadcast_to(np.asarray(times_s, np.float64), (n,))
+    t_box = as_array("box_time_s", box_time_s, (len(boxes),))
+    vel = as_array("velocity_mps", velocity_mps, (len(boxes), 3))
+    rate = as_array("yaw_rate_radps", yaw_rate_radps, (len(boxes),))
+    best = np.full(n, np.inf)
+    box = np.full(n, -1, np.int64)
+    for j in range(len(boxes)):
+        idx = None if candidates is None else candidates[j]
+        if idx is not None and idx.size == 0:
+            continue
+        o = orig if orig.shape == (3,) or idx is None else orig[idx]
+        d, dt = (dirs, times) if idx is None else (dirs[idx], times[idx])
+        t = _entry(o, d, dt - t_box[j], boxes.center_m[j], boxes.size_m[j], boxes.heading_rad[j], vel[j], rate[j])
+        sel = np.arange(n) if idx is None else idx
+        closer = t < best[sel]
+        best[sel[closer]] = t[closer]
+        box[sel[closer]] = j
+    return (box >= 0) & mov[np.maximum(box, 0)], box
+
+
+def pinhole_candidates(
+    K: np.ndarray, width: int, height: int, optical_from_frame: np.ndarray, boxes: Boxes, box_time_s: np.ndarray,
+    velocity_mps: np.ndarray, times_s: tuple[float, float], slack_m: float = 0.0,
+    yaw_rate_radps: np.ndarray | None = None,
+) -> list[np.ndarray]:  # fmt: skip
+    """Per box, the stored pixels (row-major indices) whose rays can meet it: a conservative cull.
+
+    The box, anywhere it can be during ``times_s`` (min, max capture time), lies in a sphere (centre at the mid
+    time, radius half its diagonal plus its travel plus ``slack_m``, e.g. the camera's own travel); the pixels are
+    those of the sphere's bounding rectangle in the image, or all pixels where the sphere reaches behind the
+    camera's image plane. In front of the camera the rectangle is narrowed to the convex hull of the box's
+    projected corners at both ends of ``times_s`` (the silhouette of the swept box), grown by 2 pixels plus what
+    ``slack_m`` can shift it.
+
+    Args:
+        K: (3, 3) pinhole camera matrix of the stored image; width, height: its size.
+        optical_from_frame: (4, 4) camera at its reference time, from the frame of the boxes.
+        boxes, box_time_s, velocity_mps: as :func:`ray_box_distances`.
+    """
+    t0, t1 = float(times_s[0]), float(times_s[1])
+    mid = 0.5 * (t0 + t1)
+    out = []
+    rays = None
+    for j in range(len(boxes)):
+        v = np.asarray(velocity_mps[j], np.float64)
+        c = boxes.center_m[j] + (mid - box_time_s[j]) * v
+        reach = max(abs(t0 - box_time_s[j]), abs(t1 - box_time_s[j])) + 0.5 * (t1 - t0)
+        r = 0.5 * float(np.linalg.norm(boxes.size_m[j])) + float(np.linalg.norm(v)) * reach + slack_m + 1e-6
+        x, y, z = optical_from_frame[:3, :3] @ c + optical_from_frame[:3, 3]
+        if z + r <= 0.0:  # wholly behind the camera
+            out.append(np.zeros(0, np.int64))
+            continue
+        if z - r <= 1e-3:  # around the camera's plane: the pixels whose ray passes within r of the centre
+            if rays is None:
+                rays = pixel_rays_optical(K, width, height)
+                rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+            along = rays[:, 0] * x + rays[:, 1] * y + rays[:, 2] * z
+            near = (x * x + y * y + z * z - along**2 <= r * r) & (along > -r)
+            out.append(np.flatnonzero(near))
+            continue
+        (ax0, ax1), (ay0, ay1) = _ratio_bounds(x, z, r), _ratio_bounds(y, z, r)
+        u0 = K[0, 0] * ax0 + min(K[0, 1] * ay0, K[0, 1] * ay1) + K[0, 2]
+        u1 = K[0, 0] * ax1 + max(K[0, 1] * ay0, K[0, 1] * ay1) + K[0, 2]
+        v0, v1 = K[1, 1] * ay0 + K[1, 2], K[1, 1] * ay1 + K[1, 2]
+        c0, c1 = max(int(np.floor(u0)), 0), min(int(np.ceil(u1)), width - 1)
+        r0, r1 = max(int(np.floor(v0)), 0), min(int(np.ceil(v1)), height - 1)
+        if c0 > c1 or r0 > r1:
+            out.append(np.zeros(0, np.int64))
+            continue
+        # The swept box's silhouette: hull of its corners at both ends of the time range (all in front).
+        rate = 0.0 if yaw_rate_radps is None else float(yaw_rate_radps[j])
+        ends = [boxes.subset([j]).moved(v[None], np.array([rate]), t - box_time_s[j]).corners()[0] for t in (t0, t1)]
+        corners = np.vstack(ends) @ optical_from_frame[:3, :3].T + optical_from_frame[:3, 3]
+        uv = corners @ np.asarray(K, np.float64).T
+        uv = uv[:, :2] / uv[:, 2:3]
+        grow = 2 + int(np.ceil(max(K[0, 0], K[1, 1]) * slack_m / max(z - r, 1e-3)))
+        c0, c1 = max(int(np.floor(uv[:, 0].min())) - grow, c0), min(int(np.ceil(uv[:, 0].max())) + grow, c1)
+        r0, r1 = max(int(np.floor(uv[:, 1].min())) - grow, r0), min(int(np.ceil(uv[:, 1].max())) + grow, r1)
+        if c0 > c1 or r0 > r1:
+            out.append(np.zeros(0, np.int64))
+            continue
+        hull = cv2.convexHull(np.round((uv - [c0, r0]) * 16).astype(np.int32))
+        region = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+        cv2.fillConvexPoly(region, hull, 1, lineType=cv2.LINE_8, shift=4)
+        region = cv2.dilate(region, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
+        rr, cc = np.nonzero(region)
+        out.append((rr + r0) * width + (cc + c0))
+    return out
+
+
+def _ratio_bounds(a: float, z: float, r: float) -> tuple[float, float]:
+    """Bounds of ``a' / z'`` over a sphere of radius ``r`` around ``(a, z)`` (``z > r``)."""
+    lo = (a - r) / (z - r) if a - r < 0 else (a - r) / (z + r)
+    hi = (a + r) / (z - r) if a + r > 0 else (a + r) / (z + r)
+    return lo, hi
 
 
 def sweep_time_offset_s(center_m: np.ndarray, sweep_s: float = LIDAR_SWEEP_S) -> np.ndarray:
@@ -246,7 +356,7 @@ def pixel_rays_optical(K: np.ndarray, width: int, height: int) -> np.ndarray:
     mat = as_array("K", K, (3, 3))
     vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
     pix = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
-    rays = pix @ np.linalg.inv(mat).T
+    rays = np.einsum("ij,nj->ni", np.linalg.inv(mat), pix)  # einsum: no BLAS threads for a 3 x 3
     return rays / rays[:, 2:3]
 
 

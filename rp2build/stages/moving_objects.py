@@ -26,7 +26,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from rp2build.errors import InputError
-from rp2build.geometry.boxes import Boxes, moving_mask, pixel_rays_optical, points_in_boxes
+from rp2build.geometry.boxes import Boxes, moving_mask, pinhole_candidates, pixel_rays_optical, points_in_boxes
 from rp2build.geometry.frames import invert_rigid
 from rp2build.io.boxes import FrameBoxes, read_boxes
 from rp2build.io.masks import decode_mask, encode_mask
@@ -101,14 +101,21 @@ class SampleBoxes:
         if not np.isfinite(pose_time):
             raise InputError(f"poses.parquet: no pose_timestamp for frame {t} camera {cam}", segment=self.segment)
         vehicle_from_optical = invert_rigid(world_from_vehicle) @ world_from_optical
-        dirs = pixel_rays_optical(K, width, height) @ vehicle_from_optical[:3, :3].T
+        dirs = np.einsum("ij,nj->ni", vehicle_from_optical[:3, :3], pixel_rays_optical(K, width, height))
         origins = vehicle_from_optical[:3, 3] if origins_vehicle_m is None else origins_vehicle_m
         rot = world_from_vehicle[:3, :3]
         velocity = fb.velocity_world_mps @ rot  # world axes -> the frame's vehicle axes
         box_time = (t - pose_time * 1e6) / 1e6 + fb.time_offset_s
         moving = self.moving(fb)
         boxes = Boxes(fb.center_m, fb.size_m, fb.heading_rad)
-        mask, box = moving_mask(origins, dirs, times_s, boxes, box_time, velocity, fb.yaw_rate_radps, moving)
+        times = np.asarray(times_s, np.float64)
+        slack = 0.0 if origins_vehicle_m is None else float(
+            np.linalg.norm(origins_vehicle_m - vehicle_from_optical[:3, 3], axis=1).max(initial=0.0))
+        candidates = pinhole_candidates(K, width, height, invert_rigid(vehicle_from_optical), boxes, box_time,
+                                        velocity, (float(times.min()), float(times.max())), slack,
+                                        fb.yaw_rate_radps)  # fmt: skip
+        mask, box = moving_mask(origins, dirs, times, boxes, box_time, velocity, fb.yaw_rate_radps, moving,
+                                candidates)  # fmt: skip
         seen = np.zeros(len(fb), bool)
         seen[np.unique(box[mask])] = True
         return mask.reshape(height, width), seen & moving

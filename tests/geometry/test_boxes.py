@@ -10,6 +10,7 @@ from rp2build.geometry.boxes import (
     LIDAR_SWEEP_S,
     Boxes,
     moving_mask,
+    pinhole_candidates,
     pixel_rays_optical,
     points_in_boxes,
     ray_box_distances,
@@ -133,3 +134,23 @@ def test_pixel_rays_hit_their_pixels():
     rays = pixel_rays_optical(K, 640, 480)
     p = rays @ K.T
     np.testing.assert_allclose(p[640 * 7 + 13, :2], [13, 7], atol=1e-9)
+
+
+def test_pinhole_candidates_hold_every_pixel_that_meets_the_box():
+    K = np.array([[200.0, 0, 99.5], [0, 200.0, 59.5], [0, 0, 1]])
+    w, h = 200, 120
+    rays = pixel_rays_optical(K, w, h)
+    boxes = Boxes(np.array([[1.0, 0.5, 12.0], [0.0, 0.0, 0.5], [0.0, 0.0, -20.0]]), np.full((3, 3), 2.0),
+                  np.array([0.3, 0.0, 0.0]))  # in front, around the camera, behind  # fmt: skip
+    vel = np.array([[5.0, 0.0, 0.0], [0.0, 0, 0], [0.0, 0, 0]])
+    times = np.linspace(-0.02, 0.02, w * h)  # per-pixel capture times
+    args = (boxes, np.zeros(3), vel, np.zeros(3))
+    full = ray_box_distances(np.zeros(3), rays, times, *args)
+    cand = pinhole_candidates(K, w, h, np.eye(4), boxes, np.zeros(3), vel, (-0.02, 0.02))
+    for j in range(3):
+        hit = np.flatnonzero(np.isfinite(full[:, j]))
+        assert np.isin(hit, cand[j]).all()
+    assert 0 < cand[0].size < w * h / 3 and cand[1].size == w * h and cand[2].size == 0
+    mask, _ = moving_mask(np.zeros(3), rays, times, *args, np.ones(3, bool), cand)
+    want, _ = moving_mask(np.zeros(3), rays, times, *args, np.ones(3, bool))
+    np.testing.assert_array_equal(mask, want)
