@@ -636,8 +636,9 @@ class _SegmentBuilder:
             image_uses[(s, c)] += 1
             lidar_uses[t] += 1
         images = _SortedRows(self.ext / "images.parquet", ("timestamp_us", "camera"), ("jpeg",), image_uses)
+        returns = ("return_index",) if "return_index" in pq.read_schema(self.ext / "lidar.parquet").names else ()
         lidar = _SortedRows(self.ext / "lidar.parquet", ("timestamp_us",),
-                            ("labelled", "points_vehicle", "label", "return_index"), lidar_uses)
+                            ("labelled", "points_vehicle", "label", *returns), lidar_uses)
         shard = shard_path(out, task.split, task.segment)
         npz_root = npz_dir(out, task.split, task.segment)
         if npz_root.exists():
