@@ -263,7 +263,7 @@ def moving_mask(
 def pinhole_candidates(
     K: np.ndarray, width: int, height: int, optical_from_frame: np.ndarray, boxes: Boxes, box_time_s: np.ndarray,
     velocity_mps: np.ndarray, times_s: tuple[float, float], slack_m: float = 0.0,
-    yaw_rate_radps: np.ndarray | None = None,
+    yaw_rate_radps: np.ndarray | None = None, unit_rays: np.ndarray | None = None,
 ) -> list[np.ndarray]:  # fmt: skip
     """Per box, the stored pixels (row-major indices) whose rays can meet it: a conservative cull.
 
@@ -278,18 +278,28 @@ def pinhole_candidates(
         K: (3, 3) pinhole camera matrix of the stored image; width, height: its size.
         optical_from_frame: (4, 4) camera at its reference time, from the frame of the boxes.
         boxes, box_time_s, velocity_mps: as :func:`ray_box_distances`.
+        yaw_rate_radps: (K,) or None (no turning).
+        unit_rays: (H*W, 3) the pixels' unit rays in ``optical`` (:func:`pixel_rays_optical` normalised), if the
+            caller has them.
     """
     t0, t1 = float(times_s[0]), float(times_s[1])
     mid = 0.5 * (t0 + t1)
     out = []
-    rays = None
+    rays = unit_rays
+    # The four side planes of the view frustum (through the camera centre and the image's outer pixel edges).
+    inv = np.linalg.inv(np.asarray(K, np.float64))
+    edge = np.array([[-0.5, -0.5, 1.0], [width - 0.5, -0.5, 1.0], [width - 0.5, height - 0.5, 1.0],
+                     [-0.5, height - 0.5, 1.0]]) @ inv.T  # fmt: skip
+    sides = np.cross(edge, np.roll(edge, -1, axis=0))
+    sides /= np.linalg.norm(sides, axis=1, keepdims=True)
+    sides *= np.sign(sides @ (inv @ [width / 2.0, height / 2.0, 1.0]))[:, None]  # pointing inwards
     for j in range(len(boxes)):
         v = np.asarray(velocity_mps[j], np.float64)
         c = boxes.center_m[j] + (mid - box_time_s[j]) * v
         reach = max(abs(t0 - box_time_s[j]), abs(t1 - box_time_s[j])) + 0.5 * (t1 - t0)
         r = 0.5 * float(np.linalg.norm(boxes.size_m[j])) + float(np.linalg.norm(v)) * reach + slack_m + 1e-6
         x, y, z = optical_from_frame[:3, :3] @ c + optical_from_frame[:3, 3]
-        if z + r <= 0.0:  # wholly behind the camera
+        if z + r <= 0.0 or np.any(sides @ [x, y, z] < -r):  # wholly behind the camera, or beside the view
             out.append(np.zeros(0, np.int64))
             continue
         if z - r <= 1e-3:  # around the camera's plane: the pixels whose ray passes within r of the centre

@@ -63,10 +63,19 @@ class SampleBoxes:
         self.present = status == "present" and path.is_file()
         self.frames: dict[int, FrameBoxes] = read_boxes(path, segment) if self.present else {}
         self.pose_time_s: dict[tuple[int, int], float] = {}
+        self._ray_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         if self.present:
             t = pq.read_table(str(ext / "poses.parquet"), columns=["timestamp_us", "camera", "pose_timestamp_s"])
             for ts, cam, pt in zip(*(t.column(c).to_pylist() for c in t.column_names), strict=True):
                 self.pose_time_s[(int(ts), int(cam))] = float("nan") if pt is None else float(pt)
+
+    def _rays(self, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rays, unit rays) of every stored pixel in ``optical``, built once per camera."""
+        key = (np.asarray(K, np.float64).tobytes(), int(width), int(height))
+        if key not in self._ray_cache:
+            rays = pixel_rays_optical(K, width, height)
+            self._ray_cache[key] = (rays, rays / np.linalg.norm(rays, axis=1, keepdims=True))
+        return self._ray_cache[key]
 
     def _frame(self, t: int) -> FrameBoxes | None:
         return self.frames.get(t)
@@ -101,7 +110,8 @@ class SampleBoxes:
         if not np.isfinite(pose_time):
             raise InputError(f"poses.parquet: no pose_timestamp for frame {t} camera {cam}", segment=self.segment)
         vehicle_from_optical = invert_rigid(world_from_vehicle) @ world_from_optical
-        dirs = np.einsum("ij,nj->ni", vehicle_from_optical[:3, :3], pixel_rays_optical(K, width, height))
+        rays, unit_rays = self._rays(K, width, height)
+        dirs = np.einsum("ij,nj->ni", vehicle_from_optical[:3, :3], rays)
         origins = vehicle_from_optical[:3, 3] if origins_vehicle_m is None else origins_vehicle_m
         rot = world_from_vehicle[:3, :3]
         velocity = fb.velocity_world_mps @ rot  # world axes -> the frame's vehicle axes
@@ -113,7 +123,7 @@ class SampleBoxes:
             np.linalg.norm(origins_vehicle_m - vehicle_from_optical[:3, 3], axis=1).max(initial=0.0))
         candidates = pinhole_candidates(K, width, height, invert_rigid(vehicle_from_optical), boxes, box_time,
                                         velocity, (float(times.min()), float(times.max())), slack,
-                                        fb.yaw_rate_radps)  # fmt: skip
+                                        fb.yaw_rate_radps, unit_rays)  # fmt: skip
         mask, box = moving_mask(origins, dirs, times, boxes, box_time, velocity, fb.yaw_rate_radps, moving,
                                 candidates)  # fmt: skip
         seen = np.zeros(len(fb), bool)
