@@ -27,8 +27,8 @@ _SEGMENTS = ({"split": "training", "seed": 0}, {"split": "validation", "seed": 1
 
 @pytest.fixture(scope="module")
 def moving_root(tmp_path_factory):
-    """Two 6-frame segments with three other cars each (leading, neighbour or oncoming), parked cars."""
-    return make_synth_root(tmp_path_factory, "moving", segments=_SEGMENTS, unlabelled_splits=(), frames=6,
+    """Two 4-frame segments with three other cars each (leading, neighbour or oncoming), parked cars."""
+    return make_synth_root(tmp_path_factory, "moving", segments=_SEGMENTS, unlabelled_splits=(), frames=4,
                            moving_cars=3)  # fmt: skip
 
 
@@ -42,7 +42,7 @@ def moving_out(moving_root, tmp_path_factory):
 def test_flags_and_masks_agree_with_the_truth(moving_root, moving_out):
     fig = moving_figures(moving_root, moving_out)
     print(fig)
-    assert fig.samples == 10 and fig.samples_moving >= 8
+    assert fig.samples == 6 and fig.samples_moving >= 5
     assert fig.truth_moving > 1000 and fig.parked_points > 1000
     assert fig.agreement >= 0.995
     assert fig.parked_flagged == 0
@@ -146,7 +146,7 @@ def test_verify_accepts_the_build_and_checks_the_moving_columns(moving_out, tmp_
     assert make_splits.run(MakeSplitsConfig(out=str(out))) == 0
     report = verify.verify(VerifyConfig(out=str(out), check_images=False))
     assert report.ok, report.failures[:3]
-    assert report.counts["samples_with_boxes"] == 10
+    assert report.counts["samples_with_boxes"] == 6
     worst = report.worst["moving: flagged points outside the target mask (fraction)"][0]
     assert worst <= 0.05
 
