@@ -27,6 +27,11 @@ Per ground-truth point: ``gt_capture_offset_s`` (list<float32>: capture time ``t
 z-depth in the camera at ``t*``; its plane there is the reference plane carried by ``A, b`` above:
 ``n* = Aᵀ n_t``, ``d* = d_t - n_t · b``), ``gt_return`` (list<int8>: LiDAR return 1 or 2, 0 when unknown).
 
+**Moving objects** (Waymo ``lidar_box``; null when a segment has none): per point ``gt_moving``,
+``gt_object_type``, ``gt_object_id`` (index into the sample's ``object_ids``); per sample the 1-bit PNG masks
+``moving_mask_target`` / ``moving_mask_source`` (the pixels that show a moving box, boxes carried to the capture
+time with their own track velocity) and ``moving_object_count``, ``moving_pixel_count``.
+
 ``schemas/sample_v2.json`` is a rendering of :data:`SAMPLE_SCHEMA` (regenerate with
 ``python -c 'from schemas.sample_v2 import write_schema_json; write_schema_json()'``).
 """
@@ -77,13 +82,30 @@ _ROLLING_SHUTTER: tuple[tuple[str, pa.DataType, str], ...] = (
 )  # fmt: skip
 # --- end of the rolling-shutter block --------------------------------------------------------------------------
 
+# --- moving objects (schema v2) --------------------------------------------------------------------------------
+# Null where the segment has no lidar_box (the reason is counted in dataset.json). Masks: 1-bit PNG at the stored
+# size, 255 where the nearest labelled box a pixel's ray meets is moving (boxes moved to the capture time).
+_MOVING_OBJECTS: tuple[tuple[str, pa.DataType, str], ...] = (
+    ("gt_moving", pa.list_(pa.int8()), "1 where the ground-truth point lies in a moving object's box, else 0"),
+    ("gt_object_type", pa.list_(pa.int8()), "Waymo object type of the box of the point (1 vehicle ...), 0 none"),
+    ("gt_object_id", pa.list_(pa.int32()), "index into object_ids of the box the point lies in, -1 none"),
+    ("object_ids", pa.list_(pa.string()), "laser_object_id of every box of the target frame (gt_object_id indexes it)"),
+    ("moving_mask_target", pa.binary(), "1-bit PNG, stored size: target pixels showing a moving object's box"),
+    ("moving_mask_source", pa.binary(), "1-bit PNG, stored size: the same for the source image (its own boxes)"),
+    ("moving_object_count", pa.int32(), "moving boxes of the target frame whose box shows in the target image"),
+    ("moving_pixel_count", pa.int32(), "pixels set in moving_mask_target"),
+)
+# --- end of the moving-objects block ---------------------------------------------------------------------------
+
 #: The columns version 2 adds to version 1, in order.
-V2_COLUMNS: tuple[tuple[str, pa.DataType, str], ...] = (*_ROLLING_SHUTTER,)
+V2_COLUMNS: tuple[tuple[str, pa.DataType, str], ...] = (*_ROLLING_SHUTTER, *_MOVING_OBJECTS)
+#: v2 columns that may hold nulls (a row may leave them out: no ``lidar_box`` for its segment).
+NULLABLE_COLUMNS: frozenset[str] = frozenset(name for name, _typ, _doc in _MOVING_OBJECTS)
 
 #: The explicit Arrow schema of a v2 sample row: the v1 columns, then :data:`V2_COLUMNS`.
 SAMPLE_SCHEMA: pa.Schema = pa.schema(
     [*sample_v1.SAMPLE_SCHEMA]
-    + [pa.field(name, typ, nullable=False, metadata={"doc": doc}) for name, typ, doc in V2_COLUMNS],
+    + [pa.field(name, typ, nullable=name in NULLABLE_COLUMNS, metadata={"doc": doc}) for name, typ, doc in V2_COLUMNS],
     metadata={"rp2build.schema_version": str(SCHEMA_VERSION)},
 )
 
@@ -103,7 +125,7 @@ def validate_table(table: pa.Table | pa.Schema) -> None:
         got = schema.field(index).type
         if not sample_v1._same_type(got, want):
             raise SchemaError(f"sample schema v{SCHEMA_VERSION}: column {name!r} has type {got}, expected {want}")
-        if isinstance(table, pa.Table) and table.column(index).null_count > 0:
+        if isinstance(table, pa.Table) and name not in NULLABLE_COLUMNS and table.column(index).null_count > 0:
             raise SchemaError(f"sample schema v{SCHEMA_VERSION}: column {name!r} holds nulls, it is not nullable")
 
 

@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 from rp2build.errors import SchemaError, ShapeError
 from rp2build.io.atomic import atomic_path
 from schemas import SAMPLE_SCHEMA, SAMPLE_SCHEMA_V2, validate_table, validate_table_v2
+from schemas.sample_v2 import NULLABLE_COLUMNS
 
 #: Columns holding encoded images: uncompressed, no dictionary, no statistics.
 IMAGE_COLUMNS: tuple[str, ...] = ("image_target", "image_source", "image_source_warped")
@@ -36,6 +37,8 @@ def _column_array(field: pa.Field, values: list[Any]) -> pa.Array:
         flat = np.asarray(values, dtype=typ.value_type.to_pandas_dtype()).reshape(len(values), typ.list_size)
         return pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), type=typ.value_type), typ.list_size)
     if pa.types.is_list(typ):
+        if any(v is None for v in values):  # a nullable list column with null rows
+            return pa.array([None if v is None else np.asarray(v).tolist() for v in values], type=typ)
         dtype = typ.value_type.to_pandas_dtype()
         parts = [np.asarray(v, dtype=dtype).ravel() for v in values]
         offsets = np.zeros(len(parts) + 1, dtype=np.int32)
@@ -54,7 +57,8 @@ def rows_to_table(rows: Sequence[Mapping[str, Any]], schema: pa.Schema = SAMPLE_
     arrays = []
     for field in schema:
         try:
-            values = [row[field.name] for row in rows]
+            optional = field.name in NULLABLE_COLUMNS  # absent from a row: null
+            values = [row.get(field.name) if optional else row[field.name] for row in rows]
         except KeyError as exc:
             raise SchemaError(f"sample row: column {field.name!r} is missing") from exc
         try:
@@ -201,6 +205,9 @@ def _column_values(column: pa.ChunkedArray) -> list[Any]:
     if pa.types.is_list(typ) or pa.types.is_large_list(typ):
         offsets = arr.offsets.to_numpy()
         values = arr.values.to_numpy(zero_copy_only=False)
+        if arr.null_count:  # null rows of a nullable list column stay None
+            valid = arr.is_valid().to_numpy(zero_copy_only=False)
+            return [values[offsets[i] : offsets[i + 1]] if valid[i] else None for i in range(len(arr))]
         return [values[offsets[i] : offsets[i + 1]] for i in range(len(arr))]
     return arr.to_pylist()
 

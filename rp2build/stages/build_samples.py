@@ -75,6 +75,7 @@ from rp2build.runner import SegmentTask, failure_path, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
 from rp2build.sources.jpeg import decode_checked
 from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES
+from rp2build.stages.moving_objects import MovingParams, SampleBoxes
 from schemas import SAMPLE_SCHEMA_V2
 
 STAGE = "build_samples"
@@ -600,6 +601,8 @@ class _SegmentBuilder:
         self.cameras: dict[int, _CameraSetup] = {}
         self.bad_frames: dict[tuple[int, int], dict[str, Any]] = {}  # damaged images, reported once each
         self.pairs = sorted((int(t), int(c), int(s)) for c, t, s in self.info["plan"]["pairs"])
+        self.boxes = SampleBoxes(self.ext, self.info, MovingParams(config.moving_speed_mps, config.box_margin_m,
+                                 config.box_ground_clearance_m), task.segment)  # issue 13  # fmt: skip
 
     def camera(self, cam: int) -> _CameraSetup:
         if cam not in self.cameras:
@@ -727,6 +730,8 @@ class _SegmentBuilder:
             "shutter": {name: dict(sorted(c.items())) for name, c in self.shutter_models.items() if c},
             "shutter_invalid_assumed_global": dict(sorted(self.shutter_invalid.items())),
             "bad_frames": [self.bad_frames[k] for k in sorted(self.bad_frames)],
+            "gt_points_moving": int(stats["gt_moving"]),
+            "boxes": self.info.get("boxes") or {"status": "absent", "reason": "extracted_without_boxes"},
         }
         tqdm.write(
             f"rp2build build-samples: {task.split}/{task.segment}: {writer.rows} samples of {len(self.pairs)} pairs"
@@ -911,6 +916,12 @@ class _SegmentBuilder:
             "homography_max_deviation_px": float(deviation),
             # --- end of the rolling-shutter block ------------------------------------------------------------
         }
+        # --- schema v2: moving objects (schemas/sample_v2.py) ---------------------------------------------
+        row.update(self.boxes.columns(t, s, cam_id, pts[gt.index], K, W, Himg,
+                                      pose_t.world_from_vehicle, world_from_optical_t, pose_s.world_from_vehicle,
+                                      world_from_optical_s))  # fmt: skip
+        if row["gt_moving"] is not None:
+            stats["gt_moving"] += int(row["gt_moving"].sum())
         arrays: dict[str, np.ndarray] = {}
         if config.npz:
             arrays = {

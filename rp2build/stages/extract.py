@@ -40,12 +40,14 @@ from rp2build.geometry import rolling_shutter as rs
 from rp2build.geometry.camera import Intrinsics, normalize_pixels, project_distorted, undistort_normalized
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
 from rp2build.io.atomic import atomic_path, mark_done, reset_unit, write_json
+from rp2build.io.boxes import write_boxes
 from rp2build.io.provenance import Provenance, current_marker, file_fingerprint, invalidate, stage_fields
 from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs, segment_phase
 from rp2build.progress import tqdm
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures
 from rp2build.sources import waymo_schema as ws
+from rp2build.sources.boxes import read_lidar_boxes
 from rp2build.sources.records import CAMERA_NAMES, CameraCalibration, FrameStats, LidarCalibration, LidarPoints
 
 STAGE = "extract"
@@ -732,6 +734,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         velocities = {cam: segment.camera_velocities(cam) for cam in sorted({*cameras, feature_camera})}
         stats = segment.stats()
         labelled = sorted(int(t) for t in segment.labelled_timestamps())
+        box_rows, box_absent = read_lidar_boxes(segment)  # optional lidar_box (issue 13)
         # A frame whose vehicle pose is not finite has no usable LiDAR (its sweep cannot be placed): it can be
         # neither a target nor a prior, and is counted as an invalid pose.
         bad_vehicle_pose = {t for t, pose in vehicle_poses.items() if not np.all(np.isfinite(pose))}
@@ -813,6 +816,11 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
             for t, cam, jpeg in _image_rows(segment, plan.pairs, cameras, task.segment, timing):
                 image_writer.add(_images_table({(t, cam): jpeg}))
         sizes["images.parquet"] = (unit / "images.parquet").stat().st_size
+        # Labelled boxes of the planned frames, their motion from every frame's boxes (issue 13).
+        boxes_info = write_boxes(unit / "boxes.parquet", box_rows, box_absent, vehicle_poses,
+                                 [t for p in plan.pairs for t in (p.target_us, p.source_us)])  # fmt: skip
+        if boxes_info["status"] == "present":
+            sizes["boxes.parquet"] = (unit / "boxes.parquet").stat().st_size
         inputs = _input_paths(segment)
         check = projection_check(segment, _check_frames(plan.targets, config.projection_check_frames), cameras,
                                  calibrations, vehicle_poses, camera_poses, timing)  # fmt: skip
@@ -841,6 +849,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "prior_frames": sorted(set(priors.values())),
         "prior_of": {str(t): p for t, p in sorted(priors.items())},
         "lidar_frames": sorted(kept),
+        "boxes": boxes_info,
     }
     segment_json = unit / "segment.json"
     write_json(segment_json, info_json)
@@ -857,6 +866,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "skipped": dict(sorted(plan.skipped.items())),
         "projection_check": check,
         "provenance": prov.as_dict(),
+        "boxes": boxes_info,
     }
     tqdm.write(
         f"rp2build extract: {task.split}/{task.segment}: {len(plan.pairs)} pairs, {len(kept)} LiDAR frames, "

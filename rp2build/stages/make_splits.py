@@ -206,6 +206,18 @@ def run(config: MakeSplitsConfig) -> int:
             segments[seg]["bad_frames"] = info["bad_frames"]
     failed = _failures(out)
     shutter = _shutter_and_projection(out, segments)
+    # Labelled boxes (issue 13): segments with and without them (and why), where box velocities came from.
+    boxes: Counter = Counter()
+    for (_split, seg), info in extract_done.items():
+        b = info.get("boxes") or {"status": "absent", "reason": "extracted_without_boxes"}
+        if b.get("status") == "present":
+            boxes["segments_with_boxes"] += 1
+            for source, n in (b.get("velocity") or {}).items():
+                boxes[f"velocity_{source}"] += int(n)
+        else:
+            boxes[f"segments_without_boxes:{b.get('reason')}"] += 1
+        if seg in segments:
+            segments[seg]["boxes"] = b
 
     # What the shards are: each stage's config from the markers of the units they were made from.
     standing = {k: m for k, m in built.items() if _shard_standing(extract_done, built, *k) is None}
@@ -234,6 +246,7 @@ def run(config: MakeSplitsConfig) -> int:
             "skipped": dict(sorted(skipped.items())),
             "failed_segments": len(failed),
             **shutter,
+            "boxes": dict(sorted(boxes.items())),
         },
         "segments": dict(sorted(segments.items())),
         "failed": failed,

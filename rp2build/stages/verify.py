@@ -58,6 +58,7 @@ from rp2build.io.samples import IMAGE_COLUMNS, decode_image, iter_row_groups, op
 from rp2build.scenes import SCENES
 from rp2build.sources.records import CAMERA_NAMES, SEMANTIC_CLASSES
 from rp2build.stages import verify_data
+from rp2build.stages.verify_moving import check_moving
 from schemas import SAMPLE_SCHEMA, validate_table
 
 #: Manifest name of each Waymo split folder (as make-splits writes them).
@@ -461,6 +462,7 @@ def _check_row(
         check_rolling_shutter(row, (cameras or {}).get(cam), config, report, sid)
     except Rp2Error as exc:
         report.fail(sid, "rolling_shutter", str(exc))
+    check_moving(row, config, report, sid)  # issue 13: moving objects and LiDAR returns
     return sid
 
 
