@@ -130,8 +130,9 @@ class SampleBoxes:
         seen[np.unique(box[mask])] = True
         return mask.reshape(height, width), seen & moving
 
-    def columns(self, t: int, s: int, cam: int, points_vehicle: np.ndarray, K: np.ndarray, width: int, height: int, world_from_vehicle_t: np.ndarray,
-                world_from_optical_t: np.ndarray, world_from_vehicle_s: np.ndarray | None,
+    def columns(self, t: int, s: int, cam: int, points_vehicle: np.ndarray, K: np.ndarray, width: int,
+                height: int, world_from_vehicle_t: np.ndarray, world_from_optical_t: np.ndarray,
+                world_from_vehicle_s: np.ndarray | None,
                 world_from_optical_s: np.ndarray) -> dict[str, Any]:  # fmt: skip
         """The :data:`MOVING_COLUMNS` of one sample (every value None when the segment has no boxes).
 
@@ -151,8 +152,8 @@ class SampleBoxes:
             types = np.zeros(0, np.int8)
             moving = np.zeros(0, bool)
         else:
-            box = points_in_boxes(points_vehicle, Boxes(fb.center_m, fb.size_m, fb.heading_rad), self.params.box_margin_m,
-                                  self.params.box_ground_clearance_m)  # fmt: skip
+            box = points_in_boxes(points_vehicle, Boxes(fb.center_m, fb.size_m, fb.heading_rad),
+                                  self.params.box_margin_m, self.params.box_ground_clearance_m)  # fmt: skip
             ids = [str(x) for x in fb.object_id]
             types = fb.object_type
             moving = self.moving(fb)
