@@ -168,12 +168,13 @@ def road_shifts(source: np.ndarray, warped: np.ndarray, pu: np.ndarray, pv: np.n
     steps = np.arange(-SEARCH_PX, SEARCH_PX + 1, dtype=np.float64)
     best = np.full(bounds.size + 1, np.inf)
     start = np.zeros((bounds.size + 1, 2))
+    sub = np.arange(block.size) % 3 == 0  # every third pixel is enough for the whole-pixel search
+    count = np.maximum(np.bincount(block_id[sub], minlength=best.size), 1)
     for dy in steps:
         for dx in steps:
-            val = _sample_at(source, qx + dx, qy + dy, cv2.INTER_LINEAR)
-            err = np.where(np.isfinite(val), (target - val) ** 2, 1e6)
-            ssd = np.bincount(block_id, err, minlength=best.size) / np.maximum(np.bincount(block_id,
-                                                                                            minlength=best.size), 1)
+            val = _sample_at(source, qx[sub] + dx, qy[sub] + dy, cv2.INTER_LINEAR)
+            err = np.where(np.isfinite(val), (target[sub] - val) ** 2, 1e6)
+            ssd = np.bincount(block_id[sub], err, minlength=best.size) / count
             better = ssd < best
             best[better] = ssd[better]
             start[better] = (dx, dy)

@@ -51,7 +51,7 @@ import numpy as np
 
 from rp2build.errors import InputError, ShapeError
 from rp2build.geometry.checks import as_array
-from rp2build.geometry.frames import invert_rigid
+from rp2build.geometry.frames import invert_rigid, invert_rigid_many
 from rp2build.geometry.plane import Plane
 from rp2build.io.atomic import write_bytes
 from rp2build.io.npz import npz_bytes
@@ -234,8 +234,7 @@ class SegmentTruth:
         if moving and caster.num_dynamic:
             tau = self.frame_tau_s(frame) + self.camera_timing(camera).pose_s + uniq
             motion = self.arrays["dynamic_motion"]
-            objects = np.stack([np.stack([invert_rigid(p) for p in _mover(self.route, row).local_from_body(tau)])
-                                for row in motion])  # fmt: skip
+            objects = np.stack([invert_rigid_many(_mover(self.route, row).local_from_body(tau)) for row in motion])
         hits = caster.cast(origins, dirs, objects, groups if objects is not None else None)
         hit = hits.hit & ok
         pts = np.where(hit[:, None], hits.point_local + self.world_from_local[:3, 3], np.nan)
