@@ -17,7 +17,8 @@ mesh), never the builder's code:
   max(10 cm, 2 %), or where the truth sees nothing;
 - **road alignment of image_source_warped (p95)**: at stored target pixels whose truth ray (cast at the pixel's
   raw time) hits the road (classes 18, 19), the truth source pixel ``q(p)`` is the exact capture of that road
-  point by the source image; per 16 x 16 block of such pixels, the shift ``d`` that best aligns
+  point by the source image; per 16 x 16 block of such pixels (images wider than 480 px: every ``k``-th pixel,
+  ``k = round(width / 480)``, in blocks of 16 k), the shift ``d`` that best aligns
   ``image_source_warped(p)`` with the source sampled at ``q(p) + d`` (whole-pixel search within +-6 px, then
   Gauss-Newton on the image gradients; blocks without texture in two directions are skipped) is the warp's
   error there; p95 of ``|d|`` over blocks, in stored source pixels. The source is the stored ``image_source`` or
@@ -50,8 +51,9 @@ ROAD_CLASSES = (18, 19)
 BLOCK_PX = 16
 #: Coarse search range of the road-alignment shift, pixels (larger misalignments read as this bound or less).
 SEARCH_PX = 6
-#: Stored-pixel stride of the road grid (every pixel: 1).
-ROAD_STRIDE_PX = 1
+#: The road grid: every pixel up to this image width; wider images use a stride of ``round(width / it)`` pixels
+#: and blocks of ``BLOCK_PX * stride`` (the same number of samples per block, the same cost per sample).
+ROAD_GRID_WIDTH_PX = 480
 
 
 @dataclass(frozen=True)
@@ -180,7 +182,7 @@ def road_shifts(source: np.ndarray, warped: np.ndarray, pu: np.ndarray, pv: np.n
             start[better] = (dx, dy)
     shifts, residuals = [], []
     for b, sel in enumerate(np.split(order, bounds)):
-        if sel.size < block_px * block_px // 2:
+        if sel.size < BLOCK_PX * BLOCK_PX // 2:
             continue
         d = start[b].copy()
         ok = True
@@ -347,7 +349,8 @@ def _sample(fig: _Figures, truth: SegmentTruth, pts_local, row, cam, ft, fs, cro
         fig.px.extend(np.hypot(u[good] - su[idx[good]], v[good] - sv[idx[good]]).tolist())
         fig.depth.extend((z[good] - cap.depth_m[idx[good]]).tolist())
     # Road: truth map q(p) at stored road pixels of the target.
-    gv, gu = np.mgrid[0:h:ROAD_STRIDE_PX, 0:w:ROAD_STRIDE_PX].astype(np.float64)
+    stride = max(1, round(w / ROAD_GRID_WIDTH_PX))
+    gv, gu = np.mgrid[0:h:stride, 0:w:stride].astype(np.float64)
     gu, gv = gu.ravel(), gv.ravel()
     xr, yr = truth.raw_of_stored(cam, gu, gv, crop, resize)
     pts, _, labels = truth.raycast_raw(ft, cam, xr, yr)
@@ -368,11 +371,13 @@ def _sample(fig: _Figures, truth: SegmentTruth, pts_local, row, cam, ft, fs, cro
     raw_src = (_grey(raw), cap.x_px[ok] - 0.5, cap.y_px[ok] - 0.5, scale) if raw is not None else None
     sources = {"stored": stored_src, **({"raw": raw_src} if raw_src is not None else {})}
     if fig.road_method is None:  # the combination that reproduces the builder's image best
-        best = min(((road_shifts(src[0], warped, pu, pv, src[1], src[2], kern, scale=src[3])[1], (name, kn))
+        best = min(((road_shifts(src[0], warped, pu, pv, src[1], src[2], kern, BLOCK_PX * stride, src[3])[1],
+                     (name, kn))
                     for name, src in sources.items() for kn, kern in KERNELS.items()), key=lambda t: t[0])  # fmt: skip
         fig.road_method = best[1]
     src = sources[fig.road_method[0]]
-    shifts, _ = road_shifts(src[0], warped, pu, pv, src[1], src[2], KERNELS[fig.road_method[1]], scale=src[3])
+    shifts, _ = road_shifts(src[0], warped, pu, pv, src[1], src[2], KERNELS[fig.road_method[1]], BLOCK_PX * stride,
+                            src[3])  # fmt: skip
     fig.road_shift.extend(shifts.tolist())
 
 
