@@ -5,8 +5,8 @@ at ``t*`` (the car's exact trajectory pose, not a constant-velocity model), is e
 ``t* = T(x(X, t*))`` with ``T`` the pixel-time model of :class:`.optics.ShutterTiming`. ``g(t) = T(x(X, t)) - t``
 falls monotonically (the image moves far less than one image width per readout), so it has one root in the
 readout bracket. It is found independently of any fixed-point scheme: points that no pose over the bracket can
-show are dropped first (projections from three common poses, cheap), then a secant iteration on ``g`` from the
-pose time (to ``|dt| < 1e-13 s``), with bisection (:data:`BISECTION_STEPS` halvings) for any point where the
+show are dropped first (projections from nine common poses, cheap), then a secant iteration on ``g`` from the
+pose time (to ``|dt| < 1e-12 s``), with bisection (:data:`BISECTION_STEPS` halvings) for any point where the
 secant fails. A global shutter captures at the pose time. Times are seconds after the frame timestamp here;
 callers convert.
 """
@@ -44,11 +44,12 @@ class Capture:
 
 def optical_points(local_from_vehicle: Callable[[np.ndarray], np.ndarray], vehicle_from_cam: np.ndarray,
                    frame_tau_s: float, t_s: np.ndarray, points_local: np.ndarray) -> np.ndarray:  # fmt: skip
-    """(N, 3) points ``points_local`` (N, 3) in the optical frame of the camera at times ``t_s`` (N,)."""
+    """(N, 3) points ``points_local`` (N, 3) in the optical frame of the camera at times ``t_s`` (N,) or ()."""
     t = np.asarray(t_s, np.float64)
-    if t.size > 1 and np.all(t == t.flat[0]):  # one instant: one pose
+    if t.ndim == 0 or (t.size > 1 and np.all(t == t.flat[0])):  # one instant: one pose
         lfo = local_from_vehicle(np.array([frame_tau_s + t.flat[0]]))[0] @ vehicle_from_cam @ cam_from_optical()
-        return (np.asarray(points_local, np.float64) - lfo[:3, 3]) @ lfo[:3, :3]
+        # einsum, not `@`: a threaded BLAS call costs more than it saves for (N, 3) x (3, 3) on a busy machine
+        return np.einsum("nj,ji->ni", np.asarray(points_local, np.float64) - lfo[:3, 3], lfo[:3, :3])
     lfv = local_from_vehicle(frame_tau_s + t)
     lfo = np.einsum("nij,jk->nik", lfv, vehicle_from_cam @ cam_from_optical())
     rel = np.asarray(points_local, np.float64) - lfo[:, :3, 3]
@@ -83,15 +84,22 @@ def capture(local_from_vehicle: Callable[[np.ndarray], np.ndarray], vehicle_from
     else:
         start = timing.trigger_s + timing.shutter_s / 2.0
         t_lo, t_hi = start - 0.5 * timing.readout_s, start + 1.5 * timing.readout_s
-        # Candidates: in front of and near the field of view of the camera at some instant of the bracket.
-        cand = np.zeros(n, bool)
-        for tc in (t_lo, 0.5 * (t_lo + t_hi), t_hi):
-            lfv = local_from_vehicle(np.array([frame_tau_s + tc]))[0] @ vehicle_from_cam @ cam_from_optical()
-            q = (pts - lfv[:3, 3]) @ lfv[:3, :3]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                r2 = (q[:, 0] ** 2 + q[:, 1] ** 2) / (q[:, 2] ** 2)
-            cand |= (q[:, 2] > 1e-3) & (r2 < model.fold_r2)
-        idx = np.flatnonzero(cand)
+        # Candidates: on the image, or within 0.1 image widths of it, seen from the camera at one of 9 instants
+        # over the bracket (11 ms apart: at 45 m/s a point 2.5 m away turns < 0.05 rad ~ 0.05 widths in 5.5 ms).
+        # A wide cone first (twice the field of view seen from mid-bracket), so the nine projections stay cheap.
+        q = optical_points(local_from_vehicle, vehicle_from_cam, frame_tau_s, np.float64(0.5 * (t_lo + t_hi)), pts)
+        lim_x = 2.0 * max(model.c_u_px, w - model.c_u_px) / model.f_u_px
+        lim_y = 2.0 * max(model.c_v_px, h - model.c_v_px) / model.f_v_px
+        zz = np.maximum(q[:, 2], 0.5)
+        wide = np.flatnonzero((q[:, 2] > -1.0) & (np.abs(q[:, 0]) < lim_x * zz) & (np.abs(q[:, 1]) < lim_y * zz))
+        cand = np.zeros(wide.size, bool)
+        margin = 0.1 * max(w, h)
+        for tc in np.linspace(t_lo, t_hi, 9):
+            q = optical_points(local_from_vehicle, vehicle_from_cam, frame_tau_s, np.float64(tc), pts[wide])
+            x, y, _ = model.project(q)
+            with np.errstate(invalid="ignore"):
+                cand |= (x > -margin) & (x < w + margin) & (y > -margin) & (y < h + margin)
+        idx = wide[cand]
         t = np.full(n, np.nan)
         sub = pts[idx]
 
@@ -117,10 +125,10 @@ def capture(local_from_vehicle: Callable[[np.ndarray], np.ndarray], vehicle_from
             t0[live], g0[live] = t1[live], g1[live]
             t1[live] = t2
             g1[live] = g_of(t2, live)
-            done[live] = np.abs(step) < 1e-13
+            done[live] = (np.abs(step) < 1e-12) | ~np.isfinite(step)  # NaN: behind the camera or folded
         good = done & np.isfinite(t1) & (t1 > t_lo) & (t1 < t_hi)
         t[idx[good]] = t1[good]
-        rest = np.flatnonzero(~good)
+        rest = np.flatnonzero(~good & np.isfinite(t1))
         if rest.size:  # bisection where the secant did not converge inside the bracket
             lo, hi = np.full(rest.size, t_lo), np.full(rest.size, t_hi)
             bracketed = (g_of(lo, rest) > 0) & (g_of(hi, rest) < 0)

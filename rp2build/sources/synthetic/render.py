@@ -183,7 +183,7 @@ class CameraRenderer:
         rows = max(8, _CHUNK_PIXELS // w)
         if column_local_from_vehicle is not None:
             col_cam = np.einsum("wij,jk->wik", column_local_from_vehicle, self.rig.vehicle_from_cam)
-            col_rot, col_origin = col_cam[:, :3, :3], col_cam[:, :3, 3]
+            col_rot_t, col_origin = np.ascontiguousarray(col_cam[:, :3, :3].transpose(0, 2, 1)), col_cam[:, :3, 3]
 
         def chunk(r0: int) -> None:
             r1 = min(h, r0 + rows)
@@ -192,7 +192,8 @@ class CameraRenderer:
                 hits = self.caster.cast(origin, dirs, object_from_local)
                 rgb = self._shade(hits, dirs, local_from_vehicle, object_from_local, None, lamps)
             else:
-                dirs = np.einsum("wij,rwj->rwi", col_rot, self.rays_cam[r0:r1]).reshape(-1, 3)
+                # (W, R, 3) @ (W, 3, 3): each column's rays turned by its own rotation (a batched matmul).
+                dirs = np.matmul(self.rays_cam[r0:r1].transpose(1, 0, 2), col_rot_t).transpose(1, 0, 2).reshape(-1, 3)
                 origins = np.broadcast_to(col_origin[None], (r1 - r0, w, 3)).reshape(-1, 3)
                 groups = np.tile(np.arange(w), r1 - r0)
                 hits = self.caster.cast(origins, dirs, column_object_from_local, groups)
