@@ -41,12 +41,11 @@ import numpy as np
 
 from rp2build.config import McapConfig
 from rp2build.geometry.frames import make_transform
-from rp2build.geometry.quaternion import quaternion_from_rotation
 from rp2build.io.atomic import atomic_path
 from rp2build.sources.mcap.ros2_msgs import full_name, message_definition
 from rp2build.sources.synthetic.config import SegmentSpec
 from rp2build.sources.synthetic.drive import Drive, SynthFrame
-from rp2build.sources.synthetic.optics import CAMERA_NAMES, cam_from_optical
+from rp2build.sources.synthetic.optics import CAMERA_NAMES, cam_from_optical, quaternion_xyzw
 from rp2build.sources.synthetic.trajectory import FRAME_PERIOD_US
 from rp2build.sources.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
 
@@ -114,7 +113,7 @@ def mcap_config(family: str, cameras: Sequence[int] = (1,), **overrides: Any) ->
 
 
 def _pose_parts(mat: np.ndarray) -> tuple[list[float], list[float]]:
-    q = quaternion_from_rotation(mat[:3, :3])
+    q = quaternion_xyzw(mat[:3, :3])
     return [float(v) for v in mat[:3, 3]], [float(v) for v in q]
 
 

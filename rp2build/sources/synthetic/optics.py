@@ -244,3 +244,22 @@ def rigid(rotation: np.ndarray, translation) -> np.ndarray:
     out[:3, :3] = rotation
     out[:3, 3] = np.asarray(translation, np.float64)
     return out
+
+
+def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion ``(x, y, z, w)``, ``w >= 0``, of a (3, 3) rotation (ROS / Foxglove order).
+
+    Bar-Itzhack's method: the eigenvector of the largest eigenvalue of a symmetric 4 x 4 matrix built from ``R``
+    (a different derivation from the reader's branch-wise formula).
+    """
+    r = np.asarray(rotation, np.float64)
+    k = np.array([
+        [r[0, 0] - r[1, 1] - r[2, 2], r[1, 0] + r[0, 1], r[2, 0] + r[0, 2], r[2, 1] - r[1, 2]],
+        [r[1, 0] + r[0, 1], r[1, 1] - r[0, 0] - r[2, 2], r[2, 1] + r[1, 2], r[0, 2] - r[2, 0]],
+        [r[2, 0] + r[0, 2], r[2, 1] + r[1, 2], r[2, 2] - r[0, 0] - r[1, 1], r[1, 0] - r[0, 1]],
+        [r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1], r[0, 0] + r[1, 1] + r[2, 2]],
+    ]) / 3.0  # fmt: skip
+    vals, vecs = np.linalg.eigh(k)
+    q = vecs[:, int(np.argmax(vals))]
+    q = q / np.linalg.norm(q)
+    return -q if q[3] < 0 else q

@@ -68,7 +68,7 @@ from rp2build.sources.synthetic.scene import Mesh
 from rp2build.sources.synthetic.trajectory import Mover, RoadPlane, Route, Suspension
 
 #: Bumped whenever the generator changes what it writes for a spec (reruns then rewrite).
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 
 
 def truth_paths(root: str | Path, split: str, segment: str) -> tuple[Path, Path]:
