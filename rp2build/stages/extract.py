@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from rp2build.config import ExtractConfig, config_as_dict
-from rp2build.errors import ConfigError, StageError
+from rp2build.errors import ConfigError, InputError, StageError
 from rp2build.geometry import rolling_shutter as rs
 from rp2build.geometry.camera import Intrinsics, normalize_pixels, project_distorted, undistort_normalized
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
@@ -608,12 +608,16 @@ def projection_check(
     """Compare the capture-time projection of the TOP points of ``frames`` with ``lidar_camera_projection``.
 
     Returns:
-        ``{"status": "absent"}`` when the segment has no ``lidar_camera_projection`` (or the source none at all);
+        ``{"status": "absent"}`` when the segment has no ``lidar_camera_projection`` (or the source none at all),
+        ``{"status": "unreadable", "reason": ...}`` when its rows are malformed;
         else ``{"status": "checked", "frames": [...], "cameras": {NAME: {"points", "median_px", "p95_px"} or
         {"skipped": reason}}}``.
     """
     reader = getattr(segment, "lidar_camera_projections", None)
-    projections = reader(frames) if reader is not None and frames else None
+    try:
+        projections = reader(frames) if reader is not None and frames else None
+    except InputError as exc:  # an optional check file: recorded (verify fails it), the build goes on
+        return {"status": "unreadable", "reason": str(exc)}
     if projections is None:
         return {"status": "absent"}
     offsets: dict[int, list[np.ndarray]] = {cam: [] for cam in cameras}

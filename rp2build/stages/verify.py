@@ -597,6 +597,9 @@ def check_projection(out: Path, config: VerifyConfig, report: Report) -> None:
         except (OSError, ValueError) as exc:
             report.fail(where, "projection", f"unreadable extract marker: {exc}")
             continue
+        if check and check.get("status") == "unreadable":
+            report.fail(where, "projection", f"lidar_camera_projection unreadable: {check.get('reason')}")
+            continue
         if not check or check.get("status") != "checked":
             report.counts["projection_absent"] += 1
             continue

@@ -177,3 +177,22 @@ def test_absent_projection_is_counted_not_failed(tmp_path):
     assert check["status"] == "absent"
     report = verdict(tmp_path, check)
     assert report.ok and report.counts["projection_absent"] == 1
+
+
+def test_malformed_projection_is_recorded_and_fails_verify(segment_inputs, tmp_path):
+    tables = wf.segment_tables()
+    cols = {n: [] for n in ws.SCHEMAS[ws.LIDAR_CAMERA_PROJECTION].names}
+    for t in wf.timestamps(2):
+        cols[ws.KEY_SEGMENT].append(wf.SEGMENT)
+        cols[ws.KEY_TIMESTAMP].append(t)
+        cols[ws.KEY_LASER].append(1)
+        for r in (1, 2):
+            cols[ws.LCP_RETURN_VALUES[r]].append([0.0] * 10)  # 10 values for an [8, 32, 6] shape
+            cols[ws.LCP_RETURN_SHAPE[r]].append([*wf.TOP_HW, 6])
+    tables[ws.LIDAR_CAMERA_PROJECTION] = pa.table(cols, schema=ws.SCHEMAS[ws.LIDAR_CAMERA_PROJECTION])
+    wf.write_segment(tmp_path / "root", tables)
+    check = run_check(tmp_path / "root")
+    assert check["status"] == "unreadable" and "lidar_camera_projection" in check["reason"]
+    assert wf.SEGMENT in check["reason"]
+    report = verdict(tmp_path, check)
+    assert not report.ok and report.failed_checks["projection"] == 1
