@@ -7,14 +7,13 @@ output Nyquist 0.5) divided by the input amplitude is what passes (f < 0.25) or 
 Printed by ``python -m tests.test_imaging``.
 """
 
-import cv2
 import numpy as np
 import pytest
 
 from rp2build.config import BuildSamplesConfig
 from rp2build.errors import ShapeError
 from rp2build.imaging import antialias_kernel, prepare_raw_image
-from rp2build.stages.build_samples import _camera_setup, _process_image
+from rp2build.stages.build_samples import _camera_setup, _stored_from_raw
 
 W, H = 512, 256
 FREQS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.35, 0.4, 0.45)
@@ -32,8 +31,8 @@ def amplitude(f: float, config: BuildSamplesConfig, axis: int = 0) -> float:
     img = np.tile(g[None, :], (H, 1)) if axis == 0 else np.tile(g[:, None], (1, W))
     img = np.repeat(np.clip(np.rint(img), 0, 255).astype(np.uint8)[..., None], 3, axis=2)
     cam = _camera_setup(1, _calibration(), config)
-    png = cv2.imencode(".png", img)[1].tobytes()  # lossless: only the pipeline filters
-    out = _process_image(png, cam, config, "grating")[..., 1].astype(np.float64)
+    raw = prepare_raw_image(img, cam.scale_x, cam.scale_y, config)  # lossless: only the pipeline filters
+    out = _stored_from_raw(raw, cam, config)[..., 1].astype(np.float64)
     fo = f / (cam.scale_x if axis == 0 else cam.scale_y)
     fo = fo if fo <= 0.5 else 1.0 - fo  # folded at the output's Nyquist limit
     profile = out[16:-16, 16:-16].mean(axis=0 if axis == 0 else 1)

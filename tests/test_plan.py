@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from rp2build.config import SamplingConfig
-from rp2build.errors import ShapeError
+from rp2build.errors import ConfigError, ShapeError
 from rp2build.plan import (
     INVALID_POSE,
     NO_LIDAR,
@@ -69,8 +69,8 @@ def test_source_offset_two_and_a_negative_offset():
     plan = plan_pairs(stamps, poses, VEHICLE_FROM_CAM, "training", cfg(pairs_training=0, source_offset=-1))
     assert [(stamps.index(p.target_us), stamps.index(p.source_us)) for p in plan.pairs] == [(i, i + 1) for i in
                                                                                             range(5)]  # fmt: skip
-    with pytest.raises(ShapeError):
-        plan_pairs(stamps, poses, VEHICLE_FROM_CAM, "training", cfg(source_offset=0))
+    with pytest.raises(ConfigError, match="source_offset"):  # refused when the config is made
+        cfg(source_offset=0)
 
 
 def test_standing_car_is_skipped_before_the_choice():

@@ -30,6 +30,15 @@ EXPECTED_V2 = [
     ("gt_capture_offset_s", pa.list_(F32)),
     ("gt_return", pa.list_(pa.int8())),
     ("homography_max_deviation_px", F32),
+    # the moving-objects block (nullable: no lidar_box in the segment)
+    ("gt_moving", pa.list_(pa.int8())),
+    ("gt_object_type", pa.list_(pa.int8())),
+    ("gt_object_id", pa.list_(pa.int32())),
+    ("object_ids", pa.list_(pa.string())),
+    ("moving_mask_target", pa.binary()),
+    ("moving_mask_source", pa.binary()),
+    ("moving_object_count", pa.int32()),
+    ("moving_pixel_count", pa.int32()),
 ]
 V2_VALUES = {
     "readout_direction_target": 2, "readout_duration_target_s": 0.04395, "reference_time_target_s": 1.5e9 + 0.05,
