@@ -263,7 +263,7 @@ def moving_mask(
 def pinhole_candidates(
     K: np.ndarray, width: int, height: int, optical_from_frame: np.ndarray, boxes: Boxes, box_time_s: np.ndarray,
     velocity_mps: np.ndarray, times_s: tuple[float, float], slack_m: float = 0.0,
-    yaw_rate_radps: np.ndarray | None = None, unit_rays: np.ndarray | None = None,
+    yaw_rate_radps: np.ndarray | None = None, unit_rays: np.ndarray | None = None, slack_rad: float = 0.0,
 ) -> list[np.ndarray]:  # fmt: skip
     """Per box, the stored pixels (row-major indices) whose rays can meet it: a conservative cull.
 
@@ -281,6 +281,8 @@ def pinhole_candidates(
         yaw_rate_radps: (K,) or None (no turning).
         unit_rays: (H*W, 3) the pixels' unit rays in ``optical`` (:func:`pixel_rays_optical` normalised), if the
             caller has them.
+        slack_rad: how far the actual rays may turn from those of ``optical_from_frame`` (a rolling-shutter
+            camera turning over its readout): each box's slack grows by that angle times its farthest distance.
     """
     t0, t1 = float(times_s[0]), float(times_s[1])
     mid = 0.5 * (t0 + t1)
@@ -293,12 +295,17 @@ def pinhole_candidates(
     sides = np.cross(edge, np.roll(edge, -1, axis=0))
     sides /= np.linalg.norm(sides, axis=1, keepdims=True)
     sides *= np.sign(sides @ (inv @ [width / 2.0, height / 2.0, 1.0]))[:, None]  # pointing inwards
+    # A ray turned by slack_rad moves its pixel by at most f (1 + tan^2) slack_rad, tan at the image corner.
+    tan2 = float(np.max(np.sum((edge[:, :2] / edge[:, 2:3]) ** 2, axis=1)))
+    turn_px = int(np.ceil(max(K[0, 0], K[1, 1]) * (1.0 + tan2) * slack_rad)) + (1 if slack_rad > 0.0 else 0)
     for j in range(len(boxes)):
         v = np.asarray(velocity_mps[j], np.float64)
         c = boxes.center_m[j] + (mid - box_time_s[j]) * v
         reach = max(abs(t0 - box_time_s[j]), abs(t1 - box_time_s[j])) + 0.5 * (t1 - t0)
         r = 0.5 * float(np.linalg.norm(boxes.size_m[j])) + float(np.linalg.norm(v)) * reach + slack_m + 1e-6
         x, y, z = optical_from_frame[:3, :3] @ c + optical_from_frame[:3, 3]
+        if slack_rad > 0.0:  # a ray turned by slack_rad passes within (distance * angle) of where it did
+            r += float(np.hypot(np.hypot(x, y), z) + r) * 2.0 * np.sin(min(slack_rad, np.pi / 2) / 2.0)
         if z + r <= 0.0 or np.any(sides @ [x, y, z] < -r):  # wholly behind the camera, or beside the view
             out.append(np.zeros(0, np.int64))
             continue
@@ -325,7 +332,7 @@ def pinhole_candidates(
         corners = np.vstack(ends) @ optical_from_frame[:3, :3].T + optical_from_frame[:3, 3]
         uv = corners @ np.asarray(K, np.float64).T
         uv = uv[:, :2] / uv[:, 2:3]
-        grow = 2 + int(np.ceil(max(K[0, 0], K[1, 1]) * slack_m / max(z - r, 1e-3)))
+        grow = 2 + int(np.ceil(max(K[0, 0], K[1, 1]) * slack_m / max(z - r, 1e-3))) + turn_px
         c0, c1 = max(int(np.floor(uv[:, 0].min())) - grow, c0), min(int(np.ceil(uv[:, 0].max())) + grow, c1)
         r0, r1 = max(int(np.floor(uv[:, 1].min())) - grow, r0), min(int(np.ceil(uv[:, 1].max())) + grow, r1)
         if c0 > c1 or r0 > r1:

@@ -52,6 +52,7 @@ import pyarrow.parquet as pq
 from rp2build.config import BuildSamplesConfig, config_as_dict
 from rp2build.errors import InputError, Rp2Error, StageError
 from rp2build.geometry import rolling_shutter as rs
+from rp2build.geometry.boxes import pixel_rays_optical
 from rp2build.geometry.camera import Intrinsics, undistort_crop_resize_maps
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, check_rigid, invert_rigid, transform_from_waymo
 from rp2build.geometry.ground_truth import (  # noqa: F401  (LidarSpacing, visible_points: part of this stage's API)
@@ -75,7 +76,7 @@ from rp2build.runner import SegmentTask, failure_path, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
 from rp2build.sources.jpeg import decode_checked
 from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES
-from rp2build.stages.moving_objects import MovingParams, SampleBoxes
+from rp2build.stages.moving_objects import MovingParams, PixelRays, SampleBoxes
 from schemas import SAMPLE_SCHEMA_V2
 
 STAGE = "build_samples"
@@ -506,6 +507,15 @@ def _warp_source_exact(
     return warped, np.where(valid, 255, 0).astype(np.uint8), deviation
 
 
+def _shifted(world_from: np.ndarray | None, origin: np.ndarray) -> np.ndarray | None:
+    """A ``world_from_*`` pose in ``world`` shifted by ``-origin`` (None stays None)."""
+    if world_from is None:
+        return None
+    out = np.array(world_from, np.float64)
+    out[:3, 3] -= origin
+    return out
+
+
 def _shutter_columns(which: str, camera: rs.RollingShutterCamera, pose: _Pose) -> dict[str, Any]:
     """The schema-v2 shutter columns of one image (``which``: ``target`` or ``source``)."""
     w, v, o = rs.motion_in_reference_optical(camera)
@@ -595,6 +605,8 @@ class _SegmentBuilder:
         self.shutter_models: dict[str, Counter] = {name: Counter() for name in CAMERA_NAMES.values()}
         self.shutter_invalid: Counter = Counter()
         self._timings: dict[tuple[int, int], rs.ShutterTiming] = {}
+        # camera -> (raw pixel each stored pixel is sampled from (H*W, 2), its ray in optical (H*W, 3)), row-major.
+        self._stored_pixels: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.scene, _ = classify_scene(features, config.scenes)
         self.poses = _read_poses(self.ext / "poses.parquet", task.segment)
         self.spacing = LidarSpacing.from_calibration((self.info.get("lidars") or {}).get("1"), config.lidar_columns)
@@ -667,6 +679,23 @@ class _SegmentBuilder:
                                  f"(linear {v.tolist()}, angular {w.tolist()})", segment=self.task.segment)
             v, w = np.nan_to_num(v), np.nan_to_num(w)
         return rs.RollingShutterCamera(cam.raw, timing, rs.CameraMotion(wfv, v, w, cam.vehicle_from_optical))
+
+    def pixel_rays(self, cam: _CameraSetup, camera: rs.RollingShutterCamera) -> PixelRays | None:
+        """Each stored pixel of one image at its capture time (the time of the raw pixel it is sampled from):
+        its camera centre and ray in the camera's ``world``; None for a global-shutter image (one pose)."""
+        if camera.timing.is_global:
+            return None
+        if cam.camera not in self._stored_pixels:
+            stored = cam.stored
+            vv, uu = np.mgrid[0 : stored.height_px, 0 : stored.width_px].astype(np.float64)
+            uv = np.column_stack([uu.ravel(), vv.ravel()])
+            raw_uv = rs.stored_to_raw_pixels(cam.raw, stored.K, uv)
+            self._stored_pixels[cam.camera] = (raw_uv, pixel_rays_optical(stored.K, stored.width_px,
+                                                                          stored.height_px))  # fmt: skip
+        raw_uv, rays = self._stored_pixels[cam.camera]
+        times = camera.time_of_raw_pixels(raw_uv)
+        origins, dirs = camera.motion.rays_at(rays, times)
+        return PixelRays(times, origins, dirs)
 
     def build(self) -> dict[str, Any]:
         config, task = self.config, self.task
@@ -917,9 +946,16 @@ class _SegmentBuilder:
             # --- end of the rolling-shutter block ------------------------------------------------------------
         }
         # --- schema v2: moving objects (schemas/sample_v2.py) ---------------------------------------------
-        row.update(self.boxes.columns(t, s, cam_id, pts[gt.index], K, W, Himg,
-                                      pose_t.world_from_vehicle, world_from_optical_t, pose_s.world_from_vehicle,
-                                      world_from_optical_s))  # fmt: skip
+        # Global shutter: the images' own poses (absolute world). Rolling shutter: the reference poses and each
+        # pixel's camera at its own capture time, all in the world shifted by -origin, as the frames' vehicle poses.
+        wfv_t, wfv_s = pose_t.world_from_vehicle, pose_s.world_from_vehicle
+        rays_t = rays_s = None
+        if rolling:
+            wfv_t, wfv_s = _shifted(wfv_t, origin), _shifted(wfv_s, origin)
+            if self.boxes.present:
+                rays_t, rays_s = self.pixel_rays(cam, rs_t), self.pixel_rays(cam, rs_s)
+        row.update(self.boxes.columns(t, s, cam_id, pts[gt.index], K, W, Himg, wfv_t, world_from_optical_t,
+                                      wfv_s, world_from_optical_s, rays_t, rays_s))  # fmt: skip
         if row["gt_moving"] is not None:
             stats["gt_moving"] += int(row["gt_moving"].sum())
         arrays: dict[str, np.ndarray] = {}

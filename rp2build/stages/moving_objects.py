@@ -10,8 +10,11 @@ velocity, :mod:`rp2build.io.boxes`) and ``poses.parquet`` (the images' ``pose_ti
 - **Per image**: each stored pixel's ray, from the camera at the pixel's capture time, against every box of
   that frame moved from its label time to that capture time with its own velocity and yaw rate; a pixel is
   moving when the nearest box its ray meets moves (:func:`rp2build.geometry.boxes.moving_mask`). The masks
-  have no margin. Today every pixel of an image is captured at its ``pose_timestamp`` (global-shutter model);
-  :meth:`SampleBoxes.image_mask` takes per-pixel times and camera centres for the rolling-shutter model.
+  have no margin. Global shutter: every pixel at the image's ``pose_timestamp``, from its one pose. Rolling
+  shutter: each stored pixel at the time of the raw pixel it is sampled from, its own camera centre and ray
+  direction at that time (:class:`PixelRays`, built by the caller from the image's camera motion).
+- **Box time**: a box of frame ``t`` shows its object at its label time, ``t + time_offset_s`` (the TOP sweep
+  at the box centre, :func:`rp2build.geometry.boxes.sweep_time_offset_s`); the masks move it from there.
 
 Convention: every time here is in seconds relative to the image's ``pose_timestamp``.
 """
@@ -27,6 +30,7 @@ import pyarrow.parquet as pq
 
 from rp2build.errors import InputError
 from rp2build.geometry.boxes import Boxes, moving_mask, pinhole_candidates, pixel_rays_optical, points_in_boxes
+from rp2build.geometry.checks import as_array
 from rp2build.geometry.frames import invert_rigid
 from rp2build.io.boxes import FrameBoxes, read_boxes
 from rp2build.io.masks import decode_mask, encode_mask
@@ -34,7 +38,22 @@ from rp2build.io.masks import decode_mask, encode_mask
 #: The sample columns this module fills (all null when the segment has no boxes).
 MOVING_COLUMNS: tuple[str, ...] = ("gt_moving", "gt_object_type", "gt_object_id", "object_ids", "moving_mask_target",
                                    "moving_mask_source", "moving_object_count", "moving_pixel_count")  # fmt: skip
-__all__ = ["MOVING_COLUMNS", "MovingParams", "SampleBoxes", "decode_mask", "encode_mask"]
+__all__ = ["MOVING_COLUMNS", "MovingParams", "PixelRays", "SampleBoxes", "decode_mask", "encode_mask"]
+
+
+@dataclass(frozen=True)
+class PixelRays:
+    """Each stored pixel of one image at its own capture time (rolling shutter), row-major (H*W,).
+
+    Attributes:
+        times_s: (H*W,) capture times relative to the image's ``pose_timestamp``.
+        origins_m: (H*W, 3) camera centre at each time, in the frame of the given ``world_from_vehicle``'s world.
+        directions: (H*W, 3) ray directions at each time, same world axes.
+    """
+
+    times_s: np.ndarray
+    origins_m: np.ndarray
+    directions: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -87,18 +106,21 @@ class SampleBoxes:
 
     def image_mask(self, t: int, cam: int, K: np.ndarray, width: int, height: int,
                    world_from_vehicle: np.ndarray, world_from_optical: np.ndarray,
-                   times_s: np.ndarray | float = 0.0,
-                   origins_vehicle_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+                   times_s: np.ndarray | float = 0.0, origins_vehicle_m: np.ndarray | None = None,
+                   directions_vehicle: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """The moving mask of image ``(t, cam)``.
 
         Args:
             K, width, height: the stored image's camera.
             world_from_vehicle: (4, 4) the frame's ``vehicle_pose`` (the frame of its boxes).
-            world_from_optical: (4, 4) the camera at ``pose_timestamp``.
+            world_from_optical: (4, 4) the camera at ``pose_timestamp`` (global shutter) or at its reference
+                time (rolling shutter: the cull's centre), in the world of ``world_from_vehicle``.
             times_s: capture time of every stored pixel ((H*W,) row-major) or one for all, relative to the
                 image's ``pose_timestamp``.
             origins_vehicle_m: (H*W, 3) camera centre of every pixel at its capture time (frame's ``vehicle``);
-                None: the camera at ``pose_timestamp``.
+                None: the camera of ``world_from_optical``.
+            directions_vehicle: (H*W, 3) ray of every pixel at its capture time (frame's ``vehicle`` axes);
+                None: the rays of ``world_from_optical``.
 
         Returns:
             mask: (H, W) bool; visible_moving: (K,) bool, moving boxes that cover at least one pixel.
@@ -111,7 +133,9 @@ class SampleBoxes:
             raise InputError(f"poses.parquet: no pose_timestamp for frame {t} camera {cam}", segment=self.segment)
         vehicle_from_optical = invert_rigid(world_from_vehicle) @ world_from_optical
         rays, unit_rays = self._rays(K, width, height)
-        dirs = np.einsum("ij,nj->ni", vehicle_from_optical[:3, :3], rays)
+        ref_dirs = np.einsum("ij,nj->ni", vehicle_from_optical[:3, :3], rays)
+        dirs = ref_dirs if directions_vehicle is None else as_array("directions_vehicle", directions_vehicle,
+                                                                    ref_dirs.shape)  # fmt: skip
         origins = vehicle_from_optical[:3, 3] if origins_vehicle_m is None else origins_vehicle_m
         rot = world_from_vehicle[:3, :3]
         velocity = fb.velocity_world_mps @ rot  # world axes -> the frame's vehicle axes
@@ -121,9 +145,12 @@ class SampleBoxes:
         times = np.asarray(times_s, np.float64)
         slack = 0.0 if origins_vehicle_m is None else float(
             np.linalg.norm(origins_vehicle_m - vehicle_from_optical[:3, 3], axis=1).max(initial=0.0))
+        # The cull is centred on the camera of world_from_optical; per-pixel rays turned away from it (the
+        # camera's rotation over the readout) widen it by their largest angle.
+        turn = 0.0 if directions_vehicle is None else _largest_angle(dirs, ref_dirs)
         candidates = pinhole_candidates(K, width, height, invert_rigid(vehicle_from_optical), boxes, box_time,
                                         velocity, (float(times.min()), float(times.max())), slack,
-                                        fb.yaw_rate_radps, unit_rays)  # fmt: skip
+                                        fb.yaw_rate_radps, unit_rays, slack_rad=turn)  # fmt: skip
         mask, box = moving_mask(origins, dirs, times, boxes, box_time, velocity, fb.yaw_rate_radps, moving,
                                 candidates)  # fmt: skip
         seen = np.zeros(len(fb), bool)
@@ -132,15 +159,18 @@ class SampleBoxes:
 
     def columns(self, t: int, s: int, cam: int, points_vehicle: np.ndarray, K: np.ndarray, width: int,
                 height: int, world_from_vehicle_t: np.ndarray, world_from_optical_t: np.ndarray,
-                world_from_vehicle_s: np.ndarray | None,
-                world_from_optical_s: np.ndarray) -> dict[str, Any]:  # fmt: skip
+                world_from_vehicle_s: np.ndarray | None, world_from_optical_s: np.ndarray,
+                rays_t: PixelRays | None = None, rays_s: PixelRays | None = None) -> dict[str, Any]:  # fmt: skip
         """The :data:`MOVING_COLUMNS` of one sample (every value None when the segment has no boxes).
 
         Args:
             points_vehicle: (M, 3) the ground-truth points in the target frame's ``vehicle`` frame (the frame of
                 its boxes).
             world_from_vehicle_t, world_from_vehicle_s: ``vehicle_pose`` of the target and source frames.
-            world_from_optical_t, world_from_optical_s: the cameras at their ``pose_timestamp``.
+            world_from_optical_t, world_from_optical_s: the cameras at their ``pose_timestamp`` (global shutter)
+                or reference time (rolling shutter), in the world of ``world_from_vehicle_t/_s``.
+            rays_t, rays_s: each stored pixel of the target / source at its own capture time (rolling shutter;
+                the world of ``world_from_vehicle_t/_s``); None: every pixel from ``world_from_optical`` at 0.
         """
         if not self.present:
             return dict.fromkeys(MOVING_COLUMNS)
@@ -162,9 +192,11 @@ class SampleBoxes:
         gt_moving[has] = moving[box[has]]
         gt_type = np.zeros(m, np.int8)
         gt_type[has] = types[box[has]]
-        mask_t, seen = self.image_mask(t, cam, K, width, height, world_from_vehicle_t, world_from_optical_t)
+        mask_t, seen = self.image_mask(t, cam, K, width, height, world_from_vehicle_t, world_from_optical_t,
+                                       **_per_pixel(rays_t, world_from_vehicle_t))  # fmt: skip
         if world_from_vehicle_s is not None:
-            mask_s, _ = self.image_mask(s, cam, K, width, height, world_from_vehicle_s, world_from_optical_s)
+            mask_s, _ = self.image_mask(s, cam, K, width, height, world_from_vehicle_s, world_from_optical_s,
+                                        **_per_pixel(rays_s, world_from_vehicle_s))  # fmt: skip
             source = encode_mask(mask_s)
         else:
             source = None
@@ -178,3 +210,19 @@ class SampleBoxes:
             "moving_object_count": int(seen.sum()),
             "moving_pixel_count": int(mask_t.sum()),
         }
+
+
+def _per_pixel(rays: PixelRays | None, world_from_vehicle: np.ndarray) -> dict[str, Any]:
+    """The per-pixel arguments of :meth:`SampleBoxes.image_mask` (the frame's ``vehicle``) of ``rays``."""
+    if rays is None:
+        return {}
+    R, p = world_from_vehicle[:3, :3], world_from_vehicle[:3, 3]
+    return {"times_s": rays.times_s, "origins_vehicle_m": (rays.origins_m - p) @ R,
+            "directions_vehicle": rays.directions @ R}  # fmt: skip
+
+
+def _largest_angle(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest angle (rad) between matching rows of two (N, 3) direction arrays."""
+    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    sin = np.linalg.norm(np.cross(a, b), axis=1) / (na * nb)
+    return float(np.arcsin(np.clip(sin, 0.0, 1.0)).max(initial=0.0))

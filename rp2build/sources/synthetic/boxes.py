@@ -17,8 +17,10 @@ size in the body frame, ``box_local_from_body`` (B, 4, 4) pose of static objects
 ``box_labelled`` (F, B) bool: the box has a ``lidar_box`` row in frame ``f`` (within :data:`LABEL_RANGE_M`; filled
 by :func:`lidar_box_rows` as the frames are written). The truth of a frame is about its labelled objects only
 (a moving car beyond the label range is not an object the builder can know).
-:func:`truth_moving_pixels` and :func:`truth_moving_points` answer, from these arrays and the exact motions,
-which pixels of an image and which LiDAR points belong to moving objects. Nothing here imports the builder.
+:func:`truth_moving_pixels` (one pose and time per image), :func:`truth_moving_pixels_at` (each raw pixel at
+its own exposure time: the rolling shutter) and :func:`truth_moving_points` answer, from these arrays and the
+exact motions, which pixels of an image and which LiDAR points belong to moving objects. Nothing here imports
+the builder.
 """
 
 from __future__ import annotations
@@ -207,6 +209,45 @@ def truth_moving_pixels(truth, frame: int, world_from_optical: np.ndarray, K: np
             best[sel[closer]] = t[closer]
             moving[sel[closer]] = bool(a["box_moving"][b])
     return moving.reshape(height, width)
+
+
+def truth_moving_pixels_at(truth, frame: int, camera: int, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+    """(N,) bool: which raw positions' rays meet a moving object's box first, each at its own exposure time.
+
+    Each raw edge-origin position ``(x_px, y_px)`` (N,) of camera ``camera`` in frame ``frame`` is exposed at its
+    own time (this generator's :class:`.optics.ShutterTiming`, rolling or global), seen from the exact camera
+    pose at that time along its own ray (:meth:`.optics.CameraModel.rays`), against every labelled box of the
+    frame at its exact pose at that time.
+    """
+    from rp2build.sources.synthetic.truth import _mover
+
+    a = truth.arrays
+    x, y = np.asarray(x_px, np.float64).ravel(), np.asarray(y_px, np.float64).ravel()
+    times = truth.pixel_time_s(camera, x, y)  # relative to the image's pose_timestamp
+    wfo = truth.camera_world_from_optical_at(frame, camera, times)
+    lfo = np.einsum("ij,njk->nik", np.linalg.inv(truth.world_from_local), wfo)
+    rays = truth.camera_model(camera).rays(x, y)
+    ok = np.all(np.isfinite(rays), axis=1)
+    dirs = np.einsum("nij,nj->ni", lfo[:, :3, :3], np.nan_to_num(rays))
+    origins = lfo[:, :3, 3]
+    tau = truth.frame_tau_s(frame) + truth.camera_timing(camera).pose_s + times
+    best = np.full(x.size, np.inf)
+    moving = np.zeros(x.size, bool)
+    for b in np.flatnonzero(a["box_labelled"][frame]):
+        k = int(a["box_dynamic"][b])
+        if k >= 0:
+            lfb = _mover(truth.route, a["dynamic_motion"][k]).local_from_body(tau)
+            rot, pos = lfb[:, :3, :3], lfb[:, :3, 3]
+        else:
+            rot = np.broadcast_to(a["box_local_from_body"][b][:3, :3], (x.size, 3, 3))
+            pos = np.broadcast_to(a["box_local_from_body"][b][:3, 3], (x.size, 3))
+        o = np.einsum("nji,nj->ni", rot, origins - pos) - a["box_center_body_m"][b]
+        d = np.einsum("nji,nj->ni", rot, dirs)
+        t = _slab_entry(o, d, a["box_size_m"][b] / 2)
+        closer = ok & (t < best)
+        best[closer] = t[closer]
+        moving[closer] = bool(a["box_moving"][b])
+    return moving
 
 
 def truth_moving_points(truth, frame: int, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
