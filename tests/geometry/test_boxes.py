@@ -154,3 +154,24 @@ def test_pinhole_candidates_hold_every_pixel_that_meets_the_box():
     mask, _ = moving_mask(np.zeros(3), rays, times, *args, np.ones(3, bool), cand)
     want, _ = moving_mask(np.zeros(3), rays, times, *args, np.ones(3, bool))
     np.testing.assert_array_equal(mask, want)
+
+
+def test_pinhole_candidates_hold_the_pixels_of_turned_rays():
+    # A camera yawing fast over its readout: each pixel's ray turned by up to 0.05 rad from the reference rays;
+    # without the angular slack the cull drops pixels that meet the boxes.
+    K = np.array([[200.0, 0, 99.5], [0, 200.0, 59.5], [0, 0, 1]])
+    w, h = 200, 120
+    rays = pixel_rays_optical(K, w, h)
+    angle = np.linspace(-0.05, 0.05, w)[np.tile(np.arange(w), h)]  # one angle per column (a rolling readout)
+    cos, sin = np.cos(angle), np.sin(angle)
+    turned = np.stack([cos * rays[:, 0] + sin * rays[:, 2], rays[:, 1], -sin * rays[:, 0] + cos * rays[:, 2]], -1)
+    boxes = Boxes(np.array([[4.5, 0.5, 12.0], [-3.0, 0.0, 6.0]]), np.full((2, 3), 1.5), np.array([0.3, 0.0]))
+    args = (boxes, np.zeros(2), np.zeros((2, 3)), np.zeros(2))
+    full = ray_box_distances(np.zeros(3), turned, 0.0, *args)
+    loose = pinhole_candidates(K, w, h, np.eye(4), boxes, np.zeros(2), np.zeros((2, 3)), (0.0, 0.0), slack_rad=0.05)
+    tight = pinhole_candidates(K, w, h, np.eye(4), boxes, np.zeros(2), np.zeros((2, 3)), (0.0, 0.0))
+    for j in range(2):
+        hit = np.flatnonzero(np.isfinite(full[:, j]))
+        assert hit.size > 100 and np.isin(hit, loose[j]).all()
+        assert loose[j].size < w * h / 2
+    assert not all(np.isin(np.flatnonzero(np.isfinite(full[:, j])), tight[j]).all() for j in range(2))

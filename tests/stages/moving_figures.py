@@ -12,8 +12,9 @@ The truth is the generator's own (:mod:`rp2build.sources.synthetic`), nothing of
 goes back to the raw position it is sampled from (the generator's undistortion, crop, resize), is exposed at
 that position's time (its :class:`~rp2build.sources.synthetic.optics.ShutterTiming`) from the exact camera pose
 at that time, and meets every object at its exact pose at that time. ``global-shutter mask`` is what a
-global-shutter model gives on the same images (every pixel from the camera at ``pose_timestamp``, objects at
-that time) scored against the same truth: what ignoring the rolling shutter costs.
+global-shutter model of the truth gives on the same images (every pixel from the camera at ``pose_timestamp``,
+objects at that time) scored against the same truth; the second line is the builder with ``[build_samples]
+shutter = "global"`` on the same extract: what ignoring the rolling shutter costs.
 """
 
 from __future__ import annotations
@@ -130,6 +131,17 @@ def build(root: Path, out: Path) -> None:
     assert build_samples.run(BuildSamplesConfig(out=str(out), crop=CROP, resize=RESIZE)) == 0
 
 
+def rebuild_samples(out: Path, shutter: str) -> None:
+    """build-samples again over the same extract, with ``[build_samples] shutter = shutter``."""
+    import shutil
+
+    from rp2build.config import BuildSamplesConfig
+    from rp2build.stages import build_samples
+
+    shutil.rmtree(out / "samples", ignore_errors=True)
+    assert build_samples.run(BuildSamplesConfig(out=str(out), crop=CROP, resize=RESIZE, shutter=shutter)) == 0
+
+
 def main() -> None:
     from rp2build.sources.synthetic import SynthConfig, run
 
@@ -148,6 +160,8 @@ def main() -> None:
                             height=320, cameras=(1,), moving_cars=3, progress=False, **extra))  # fmt: skip
         build(root, out)
         print(f"rp2build moving objects vs truth: {moving_figures(root, out)}")
+        rebuild_samples(out, "global")
+        print(f"rp2build moving objects vs truth, build-samples shutter = global: {moving_figures(root, out)}")
 
 
 if __name__ == "__main__":
