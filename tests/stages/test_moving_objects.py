@@ -187,3 +187,31 @@ def test_verify_accepts_the_build_and_checks_the_moving_columns(moving_out, tmp_
         r["moving_mask_target"] = encode_mask(np.roll(m, m.shape[1] // 2, axis=1))
 
     assert any("outside" in m for m in failures(shift_mask))
+
+
+def test_mask_rays_are_the_truth_pixel_rays_at_their_exposure_times(moving_root, moving_out):
+    # Each stored pixel's capture time, camera centre and ray (what the moving masks cast) against the
+    # generator's own: raw position of the stored pixel, its exposure time, the exact camera pose then.
+    from rp2build.config import BuildSamplesConfig
+    from rp2build.runner import SegmentTask
+    from rp2build.sources.synthetic import load_truth
+    from rp2build.stages.build_samples import _SegmentBuilder
+    from tests.stages.moving_figures import CROP, RESIZE
+
+    split, seg = _SEGMENTS[1]["split"], segment_names(moving_root, _SEGMENTS[1]["split"])[0]
+    truth = load_truth(moving_root, split, seg)
+    b = _SegmentBuilder(BuildSamplesConfig(out=str(moving_out), crop=CROP, resize=RESIZE), SegmentTask(split, seg))
+    t = int(truth.timestamps_us[2])
+    cam, pose = b.camera(1), b.pose(t, 1)
+    origin = pose.camera_world_from_vehicle[:3, 3].copy()
+    rays = b.pixel_rays(cam, b.shutter_camera(t, cam, pose, origin))
+    vv, uu = np.mgrid[0 : RESIZE[1], 0 : RESIZE[0]].astype(np.float64)
+    xr, yr = truth.raw_of_stored(1, uu.ravel(), vv.ravel(), CROP, RESIZE)
+    times = truth.pixel_time_s(1, xr, yr)
+    wfo = truth.camera_world_from_optical_at(2, 1, times)
+    want = np.einsum("nij,nj->ni", wfo[:, :3, :3], truth.camera_model(1).rays(xr, yr))
+    cos = np.sum(want * rays.directions, 1) / np.linalg.norm(want, axis=1) / np.linalg.norm(rays.directions, axis=1)
+    assert np.ptp(times) > 0.03  # a rolling shutter: the stored image spans most of the 44 ms readout
+    assert np.abs(times - rays.times_s).max() < 1e-6
+    assert np.linalg.norm(wfo[:, :3, 3] - origin - rays.origins_m, axis=1).max() < 2e-3
+    assert np.arccos(np.clip(cos, -1.0, 1.0)).max() < 1e-3  # 0.1 px at 100 px focal length
