@@ -20,7 +20,7 @@ from rp2build.stages import make_splits
 from rp2build.stages.moving_objects import MOVING_COLUMNS, decode_mask
 from schemas import validate_table
 from tests.stages.conftest import make_synth_root, segment_names
-from tests.stages.moving_figures import build, moving_figures
+from tests.stages.moving_figures import build, moving_figures, rebuild_samples
 
 _SEGMENTS = ({"split": "training", "seed": 0}, {"split": "validation", "seed": 1, "speed_mps": 16.0})
 
@@ -48,6 +48,19 @@ def test_flags_and_masks_agree_with_the_truth(moving_root, moving_out):
     assert fig.parked_flagged == 0
     assert len(fig.iou_target) >= fig.samples_moving and min(fig.iou_target) >= 0.95
     assert min(fig.iou_source) >= 0.95
+    assert len(fig.iou_global) == fig.samples_moving
+
+
+def test_masks_under_a_global_shutter_model_are_worse(moving_root, moving_out, tmp_path):
+    # The same extract built with shutter = "global": every pixel from one pose at pose_timestamp. Measured
+    # (median target IoU): rolling 0.993, global 0.982.
+    out = tmp_path / "out"
+    shutil.copytree(moving_out, out)
+    rolling = moving_figures(moving_root, moving_out)
+    rebuild_samples(out, "global")
+    glob = moving_figures(moving_root, out)
+    print("shutter = global:", glob)
+    assert np.median(glob.iou_target) < np.median(rolling.iou_target) - 0.005
 
 
 def test_columns_validate_and_are_consistent(moving_out):
@@ -174,3 +187,31 @@ def test_verify_accepts_the_build_and_checks_the_moving_columns(moving_out, tmp_
         r["moving_mask_target"] = encode_mask(np.roll(m, m.shape[1] // 2, axis=1))
 
     assert any("outside" in m for m in failures(shift_mask))
+
+
+def test_mask_rays_are_the_truth_pixel_rays_at_their_exposure_times(moving_root, moving_out):
+    # Each stored pixel's capture time, camera centre and ray (what the moving masks cast) against the
+    # generator's own: raw position of the stored pixel, its exposure time, the exact camera pose then.
+    from rp2build.config import BuildSamplesConfig
+    from rp2build.runner import SegmentTask
+    from rp2build.sources.synthetic import load_truth
+    from rp2build.stages.build_samples import _SegmentBuilder
+    from tests.stages.moving_figures import CROP, RESIZE
+
+    split, seg = _SEGMENTS[1]["split"], segment_names(moving_root, _SEGMENTS[1]["split"])[0]
+    truth = load_truth(moving_root, split, seg)
+    b = _SegmentBuilder(BuildSamplesConfig(out=str(moving_out), crop=CROP, resize=RESIZE), SegmentTask(split, seg))
+    t = int(truth.timestamps_us[2])
+    cam, pose = b.camera(1), b.pose(t, 1)
+    origin = pose.camera_world_from_vehicle[:3, 3].copy()
+    rays = b.pixel_rays(cam, b.shutter_camera(t, cam, pose, origin))
+    vv, uu = np.mgrid[0 : RESIZE[1], 0 : RESIZE[0]].astype(np.float64)
+    xr, yr = truth.raw_of_stored(1, uu.ravel(), vv.ravel(), CROP, RESIZE)
+    times = truth.pixel_time_s(1, xr, yr)
+    wfo = truth.camera_world_from_optical_at(2, 1, times)
+    want = np.einsum("nij,nj->ni", wfo[:, :3, :3], truth.camera_model(1).rays(xr, yr))
+    cos = np.sum(want * rays.directions, 1) / np.linalg.norm(want, axis=1) / np.linalg.norm(rays.directions, axis=1)
+    assert np.ptp(times) > 0.03  # a rolling shutter: the stored image spans most of the 44 ms readout
+    assert np.abs(times - rays.times_s).max() < 1e-6
+    assert np.linalg.norm(wfo[:, :3, 3] - origin - rays.origins_m, axis=1).max() < 2e-3
+    assert np.arccos(np.clip(cos, -1.0, 1.0)).max() < 1e-3  # 0.1 px at 100 px focal length
