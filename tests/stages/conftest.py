@@ -26,7 +26,10 @@ DEFAULT_SEGMENTS: tuple[Mapping[str, Any], ...] = (
     {"split": "validation", "seed": 1, "grade_percent": -2.0, "cross_slope_percent": 1.0},
 )
 #: Fields applied to every segment unless overridden.
-DEFAULTS: Mapping[str, Any] = {"frames": 8, "width": 480, "height": 320, "cameras": (1,), "progress": False}
+#: The stage tests were written against exact global-shutter images (their figures are the global-shutter ones);
+#: the rolling-shutter build has its own tests on rolling-shutter roots (``global_shutter=False``).
+DEFAULTS: Mapping[str, Any] = {"frames": 8, "width": 480, "height": 320, "cameras": (1,), "progress": False,
+                               "global_shutter": True}
 
 
 def make_synth_root(
