@@ -1041,6 +1041,12 @@ def _upstream_done(config: BuildSamplesConfig, tasks: list[SegmentTask]) -> list
             continue
         tqdm.write(f"rp2build build-samples: {task.split}/{task.segment}: failed in {failed[0]}; skipped",
                    file=sys.stderr)  # fmt: skip
+        # Its old samples were made from inputs that no longer stand: remove them (no manifest may name them).
+        unit = unit_dir(config.out, task.split, task.segment)
+        if unit.exists():
+            invalidate(unit)
+        shard_path(config.out, task.split, task.segment).unlink(missing_ok=True)
+        shutil.rmtree(npz_dir(config.out, task.split, task.segment), ignore_errors=True)
         stale = failure_path(stage_dir(config.out), task)
         if stale.exists():
             stale.unlink()

@@ -9,16 +9,18 @@ import shutil
 import numpy as np
 import pytest
 
-from rp2build.config import VerifyConfig
+from rp2build.config import MakeSplitsConfig, VerifyConfig
 from rp2build.io.samples import iter_sample_rows
-from rp2build.stages import verify, verify_data
+from rp2build.stages import make_splits, verify, verify_data
 from tests.stages import corrupt
 from tests.stages.samples_helpers import built, copy_out, shards
 
 
 @pytest.fixture(scope="module")
 def clean(synth_root, tmp_path_factory):
-    return built(synth_root, tmp_path_factory)
+    out = copy_out(built(synth_root, tmp_path_factory), tmp_path_factory.mktemp("verify_data") / "out")
+    assert make_splits.run(MakeSplitsConfig(out=str(out))) == 0  # verify needs dataset.json and the manifests
+    return out
 
 
 def _segments(out):
