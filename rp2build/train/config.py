@@ -21,7 +21,7 @@ def _req(help: str) -> Any:  # noqa: A002
     return field(metadata={"help": help})
 
 
-ModelName = Literal["rpanet", "gammanet"]
+ModelName = Literal["rpanet", "gammanet", "targetnet"]
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,8 @@ class TrainConfig:
     split: str = _f("train", "manifest to train on (splits/<split>.jsonl)")
     run_dir: str = _f("", "folder for checkpoints and logs (default: <data>/train/<model>)")
     model: ModelName = _f(
-        "rpanet", "rpanet: shared encoder + local cross-attention; gammanet: the stacked pair, no attention"
+        "rpanet", "rpanet: shared encoder + local cross-attention; gammanet: the stacked pair, no attention; "
+        "targetnet: the target image alone"
     )
     scale: float = _f(0.25, "image scale seen by the network (0.25: 960x512 -> 240x128)")
     channels: int = _f(32, "feature channels of the encoder at 1/2 resolution (doubled at 1/4 and below)")
@@ -103,19 +104,37 @@ class EvalConfig:
 
 @dataclass(frozen=True)
 class CheckShardsConfig:
-    """``check-shards``: train RPANet and GammaNet, evaluate them with both baselines, check the margins."""
+    """``check-shards``: geometry-sensitive checks, then RPANet against every baseline on held-out segments.
+
+    Convention: the networks (``models``) are RPANet with all three losses and the supervised-only baselines
+    ``gammanet`` (the stacked pair) and ``targetnet`` (the target image alone); the training-free baselines are
+    ``zero``, ``cell_prior`` (median training gamma per ``prior_cell_px`` cell) and ``geometry`` (DIS flow).
+    """
 
     data: str = _req("output folder of a built dataset with train and val manifests")
     out_dir: str = _f("", "folder of the runs and the report (default: <data>/check_shards)")
-    models: tuple[str, ...] = _f(("rpanet", "gammanet"), "networks to train and evaluate")
+    models: tuple[str, ...] = _f(("rpanet", "gammanet", "targetnet"), "networks to train and evaluate")
     steps: int = _f(600, "optimiser steps per network")
     batch_size: int = _f(4, "samples per step")
     scale: float = _f(0.25, "image scale seen by the networks")
+    channels: int = _f(32, "encoder channels of every network")
     seed: int = _f(0, "seed of the training runs")
+    threads: int = _f(2, "torch CPU threads")
     train_split: str = _f("train", "manifest to train on")
     val_split: str = _f("val", "manifest to evaluate on (held-out segments)")
-    min_gain: float = _f(
-        0.2, "rpanet must beat --method zero by this fraction on height MAE (h<1 m) and depth MAE (d<30 m)"
-    )
+    margins: bool = _f(True, "train the networks and check RPANet against every baseline (height bins, d<30)")
     limit_val: int = _f(0, "evaluate only the first N validation samples (0: all)")
+    prior_cell_px: int = _f(32, "cell size of the image-free cell prior, stored pixels")
+    bootstrap: int = _f(1000, "bootstrap resamples of the validation segments for the confidence intervals")
+    confidence: float = _f(0.95, "level of the bootstrap confidence intervals")
+    learned_geometry: bool = _f(True, "run the learned geometry test (photometric loss only, clean vs corrupted)")
+    geometry_model: str = _f("gammanet", "network of the learned geometry test")
+    geometry_steps: int = _f(300, "optimiser steps per run of the learned geometry test")
+    geometry_seeds: int = _f(3, "seeds per dataset of the learned geometry test (at least 3 for a spread)")
+    geometry_scale: float = _f(0.25, "image scale of the learned geometry test")
+    geometry_channels: int = _f(16, "encoder channels of the learned geometry test")
+    geometry_corruptions: tuple[str, ...] = _f(
+        ("T_x0.5", "T_x2", "cx_+20px", "cx_-20px"), "consistent corruptions the clean copy must beat"
+    )
+    verify_data: bool = _f(True, "run verify's photometric-optimum data check per segment on every split")
     progress: bool = _f(True, "show progress bars")

@@ -5,6 +5,8 @@
   V from the warped-source features), and a fusion head (a small U-Net) that outputs gamma from the target
   features, the attended values and the attention's expected offset (a soft match, 2 channels).
 - :class:`GammaNet`: the same encoder on the stacked pair (6 channels) and the same head, no cross-attention.
+- :class:`TargetNet`: the same encoder on the target image alone and the same head (a baseline that cannot see
+  parallax: whatever it scores comes from the appearance and layout of one image).
 
 Convention: inputs are (B, 3, H, W) RGB in [0, 1] at the training scale; the encoder ends at 1/4 (the
 attention works there: at the default scale 0.25 a feature pixel is 16 pixels of the stored 960 x 512 image,
@@ -107,7 +109,7 @@ def _normalise(target: torch.Tensor, warped: torch.Tensor) -> tuple[torch.Tensor
 class ModelSpec:
     """What a checkpoint needs to rebuild its network."""
 
-    model: Literal["rpanet", "gammanet"] = "rpanet"
+    model: Literal["rpanet", "gammanet", "targetnet"] = "rpanet"
     channels: int = 32
     attention_field: int = 9
     attention_dilation: int = 1
@@ -159,6 +161,20 @@ class GammaNet(nn.Module):
         return self.head(quarter, half, full)
 
 
+class TargetNet(nn.Module):
+    """The encoder on the target image alone (3 channels), the same head; ``forward(I_t, I_s^w)`` ignores ``I_s^w``."""
+
+    def __init__(self, spec: ModelSpec):
+        super().__init__()
+        self.spec = spec
+        self.encoder = Encoder(3, spec.channels)
+        self.head = GammaHead(2 * spec.channels, spec.channels)
+
+    def forward(self, target: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
+        full, half, quarter = self.encoder(_normalise(target, target)[0])
+        return self.head(quarter, half, full)
+
+
 def make_model(spec: ModelSpec) -> nn.Module:
-    """The network of a spec (``rpanet`` or ``gammanet``)."""
-    return RPANet(spec) if spec.model == "rpanet" else GammaNet(spec)
+    """The network of a spec (``rpanet``, ``gammanet`` or ``targetnet``)."""
+    return {"rpanet": RPANet, "gammanet": GammaNet, "targetnet": TargetNet}[spec.model](spec)

@@ -77,8 +77,15 @@ def _render(K: np.ndarray, optical_t_from_cam: np.ndarray, scene: dict) -> np.nd
     return np.clip(np.rint(col[..., ::-1] * 255.0), 0, 255).astype(np.uint8)
 
 
-def make_sample(seed: int, segment: str, split: str, scene_name: str, index: int, *, gt_fraction: float = 0.3) -> dict:
-    """One sample row (all columns of ``schemas.SAMPLE_SCHEMA``) of a random scene."""
+def make_sample(seed: int, segment: str, split: str, scene_name: str, index: int, *, gt_fraction: float = 0.3,
+                translation_scale: float = 1.0, principal_shift_px: float = 0.0) -> dict:
+    """One sample row (all columns of ``schemas.SAMPLE_SCHEMA``) of a random scene.
+
+    ``translation_scale`` / ``principal_shift_px`` make a consistently wrong build: the images are rendered with
+    the true camera and motion, but the row stores ``T x scale`` (with ``d_s = d_t - n_t . T`` of it) and the
+    principal point moved by the shift in ``u``; ``H`` is built from the stored values and ``I_s^w`` warped with it;
+    the ground-truth points are where the stored camera would project them (``u + shift``; off-image ones dropped).
+    """
     rng = np.random.default_rng(seed)
     K = np.array([[70.0, 0.0, (WIDTH - 1) / 2 + rng.uniform(-2, 2)], [0.0, 70.0, 26.0 + rng.uniform(-2, 2)],
                   [0.0, 0.0, 1.0]])  # fmt: skip
@@ -97,6 +104,14 @@ def make_sample(seed: int, segment: str, split: str, scene_name: str, index: int
     }  # fmt: skip
     img_t = _render(K, np.eye(4), scene)
     img_s = _render(K, target_from_source, scene)
+    K_true = K
+    if translation_scale != 1.0:  # a wrong baseline: the stored pose and source plane follow it
+        T = T * translation_scale
+        target_from_source = make_transform(R, T)
+        d_s = d_t - n_t @ T
+    if principal_shift_px != 0.0:  # a wrong principal point
+        K = K.copy()
+        K[0, 2] += principal_shift_px
     H = parallax.road_homography(K, K, R, T, n_s, d_s)
     warped = cv2.warpPerspective(img_s, H, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
@@ -104,9 +119,12 @@ def make_sample(seed: int, segment: str, split: str, scene_name: str, index: int
     keep = rng.random(HEIGHT * WIDTH) < gt_fraction
     cells = np.flatnonzero(keep)
     uv = np.column_stack([cells % WIDTH, cells // WIDTH]).astype(np.float64) + rng.uniform(-0.3, 0.3, (len(cells), 2))
-    rays = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(K).T
+    rays = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(K_true).T
     pts, which, _ = _cast(np.zeros(3), rays, scene)
     depth, height, gamma = parallax.depth_height_gamma_of_points(pts, n_t, d_t)
+    uv = uv + np.array([principal_shift_px, 0.0])
+    seen = (uv[:, 0] >= -0.5) & (uv[:, 0] < WIDTH - 0.5)
+    uv, pts, which, depth, height, gamma = uv[seen], pts[seen], which[seen], depth[seen], height[seen], gamma[seen]
     label = np.where(which == 0, 18, np.where(which == 1, 10, 15)).astype(np.int8)
     grey = lambda im: cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float64) / 255.0  # noqa: E731
     road = which == 0
@@ -160,9 +178,12 @@ SEGMENTS: tuple[tuple[str, str, str, int], ...] = (
 
 
 def write_dataset(
-    out: Path, segments=SEGMENTS, seed: int = 0, row_group_mb: float = 0.02, gt_fraction: float = 0.3
+    out: Path, segments=SEGMENTS, seed: int = 0, row_group_mb: float = 0.02, gt_fraction: float = 0.3, **wrong: float
 ) -> Path:
-    """Write shards, manifests and a ``dataset.json`` like ``make-splits`` does; returns ``out``."""
+    """Write shards, manifests and a ``dataset.json`` like ``make-splits`` does; returns ``out``.
+
+    ``wrong``: ``translation_scale`` and/or ``principal_shift_px`` of :func:`make_sample` (a consistently wrong build).
+    """
     import pyarrow.parquet as pq
 
     out = Path(out)
@@ -171,7 +192,7 @@ def write_dataset(
     seg_counts: dict[str, dict[str, int]] = {}
     segs = {}
     for k, (split, segment, scene, n) in enumerate(segments):
-        rows = [make_sample(seed * 1000 + 100 * k + i, segment, split, scene, i, gt_fraction=gt_fraction)
+        rows = [make_sample(seed * 1000 + 100 * k + i, segment, split, scene, i, gt_fraction=gt_fraction, **wrong)
                 for i in range(n)]  # fmt: skip
         rel = f"samples/{split}/{segment}.parquet"
         write_shard(out / rel, rows, row_group_mb=row_group_mb)

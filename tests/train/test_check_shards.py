@@ -1,28 +1,90 @@
+"""check-shards must fail on consistently broken shards and pass on clean ones (tests that can fail)."""
+
 import json
 
-from rp2build.train import check_shards
-from rp2build.train.config import CheckShardsConfig
+import numpy as np
+import pytest
+
+from rp2build.io.samples import iter_sample_rows
+from rp2build.train import check_shards, corrupt
+from rp2build.train.config import CheckShardsConfig, EvalConfig
+from tests.train.synthetic_shards import write_dataset
+
+#: The learned geometry test, small: 64 x 32 images, 8 channels, 60 steps, 3 seeds (measured: the clean fixture
+#: wins by 5-20x the seed spread; a consistently wrong one loses by as much).
+FAST = ["--steps", "2", "--batch-size", "4", "--no-margins", "--no-verify-data", "--geometry-steps", "60",
+        "--geometry-scale", "0.5", "--geometry-channels", "8", "--threads", "1", "--no-progress"]  # fmt: skip
 
 
-def test_check_shards_runs_end_to_end_and_reports(tiny_dataset, tmp_path, capsys):
-    out = tmp_path / "check"
-    code = check_shards.main(["--data", str(tiny_dataset), "--out-dir", str(out), "--steps", "3", "--batch-size", "2",
-                              "--scale", "0.5", "--models", "rpanet", "--no-progress"])  # fmt: skip
-    report = json.loads((out / "report.json").read_text())
-    assert code == (0 if report["ok"] else 1)
-    names = [r["name"] for r in report["evaluation"]]
-    assert names == ["zero", "geometry", "rpanet"]
-    checks = {c["check"]: c["ok"] for c in report["checks"]}
-    assert checks["stored gamma explains the images off the road better than gamma = 0 or flipped T"]
-    assert any(k.startswith("rpanet height_mae_m h<1") for k in checks)
-    c = report["geometry_consistency"]
-    assert c["stored_gamma"] < c["zero_gamma"] and c["stored_gamma"] < c["flipped_T"]
-    assert c["stored_gamma_off_road"] < c["zero_gamma_off_road"] < c["flipped_T_off_road"] + 1.0
-    md = (out / "report.md").read_text()
-    assert "| rpanet |" in md and "## Checks" in md
-    assert "PASS stored gamma explains" in capsys.readouterr().out
+def _run(data, out, corruptions):
+    code = check_shards.main(["--data", str(data), "--out-dir", str(out), *FAST, "--geometry-corruptions",
+                              *corruptions])  # fmt: skip
+    return code, json.loads((out / "report.json").read_text())
+
+
+def _learned(report):
+    return [c for c in report["checks"] if c["check"].startswith("learned geometry")]
+
+
+def test_clean_fixture_passes(tiny_dataset, tmp_path):
+    code, report = _run(tiny_dataset, tmp_path / "check", ["T_x0.5", "cx_+20px"])
+    learned = _learned(report)
+    assert len(learned) == 4 and all(c["status"] == "PASS" for c in learned), report["checks"]
+    assert code == 0 and report["ok"]
+    stats = report["learned_geometry"]["stats"]
+    assert len(stats["clean"]["h<1"]["runs"]) == 3
+    md = (tmp_path / "check" / "report.md").read_text()
+    assert "## Learned geometry test" in md and "PASS learned geometry" in md
+
+
+@pytest.mark.parametrize("wrong, mirror", [({"translation_scale": 0.5}, "T_x2"),
+                                           ({"principal_shift_px": 20.0}, "cx_-20px")])  # fmt: skip
+def test_consistently_corrupted_fixture_fails(tmp_path, wrong, mirror, capsys):
+    data = write_dataset(tmp_path / "wrong", **wrong)
+    code, report = _run(data, tmp_path / "check", [mirror])
+    assert code == 1 and not report["ok"]
+    learned = _learned(report)
+    assert learned and all(c["status"] == "FAIL" for c in learned), report["checks"]
+    assert "FAIL learned geometry: clean beats " + mirror in capsys.readouterr().out
+
+
+def test_corrupted_copy_is_consistent(tiny_dataset, tmp_path):
+    """T x0.5: d_s and H follow T, the ground truth stays; c_u + 20: the points move with the principal point."""
+    shard = next((tiny_dataset / "samples").rglob("*.parquet"))
+    row = next(iter_sample_rows(shard))
+    half = corrupt.corrupt_row(row, corrupt.CORRUPTIONS["T_x0.5"])
+    T, T2 = (np.asarray(r["target_from_source"]).reshape(4, 4)[:3, 3] for r in (row, half))
+    np.testing.assert_allclose(T2, 0.5 * T)
+    n_t, d_t = np.asarray(row["plane_normal_target"]), row["camera_height_target_m"]
+    assert half["camera_height_source_m"] == pytest.approx(d_t - n_t @ T2)
+    assert not np.allclose(half["homography"], row["homography"])
+    np.testing.assert_array_equal(half["gt_u_px"], row["gt_u_px"])
+    moved = corrupt.corrupt_row(row, corrupt.CORRUPTIONS["cx_+20px"])
+    assert np.asarray(moved["intrinsics"])[2] == pytest.approx(np.asarray(row["intrinsics"])[2] + 20.0)
+    assert len(moved["gt_u_px"]) < len(row["gt_u_px"]) and len(moved["gt_u_px"]) == len(moved["gt_gamma"])
+    assert np.max(moved["gt_u_px"]) < 127.5
+
+
+def test_bootstrap_is_over_segments():
+    """One segment far off and one exact: the interval spans both; with one segment it collapses to the MAE."""
+    ec = EvalConfig(data="d")
+    errs = {}
+    for seg, err in (("a", 0.0), ("b", 1.0)):
+        e = check_shards.SegmentErrors("city")
+        e.gt_height_m.append(np.full(100, 0.05))
+        e.height_err_m.append(np.full(100, err))
+        e.gt_depth_m.append(np.full(100, 10.0))
+        e.depth_err_m.append(np.full(100, err))
+        e.samples = 1
+        errs[seg] = e
+    s = check_shards.summarise(errs, ec, 500, 0.9)
+    b = s["overall"]["bins"]["h<0.1"]
+    assert b["mae"] == pytest.approx(0.5) and b["points"] == 200
+    assert b["ci"][0] == pytest.approx(0.0) and b["ci"][1] == pytest.approx(1.0)
+    one = check_shards.summarise({"a": errs["a"]}, ec, 500, 0.9)["overall"]["bins"]["d<30"]
+    assert one["ci"] == [0.0, 0.0] and one["median"] == 0.0
 
 
 def test_config_of_the_command_line():
     cfg = check_shards.build_config(CheckShardsConfig, {"data": "d", "models": ("gammanet",)})
-    assert cfg.models == ("gammanet",) and cfg.steps == 600
+    assert cfg.models == ("gammanet",) and cfg.steps == 600 and cfg.geometry_seeds == 3
