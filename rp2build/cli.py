@@ -105,9 +105,10 @@ COMMANDS: dict[str, Command] = {
         positional=("out",),
     ),
     "check-shards": Command(
-        "train RPANet and GammaNet, evaluate them with the zero and geometry baselines, check the margins",
+        "geometry checks that fail on corrupted shards, then RPANet against every baseline on held-out segments",
         "rp2build.train.config:CheckShardsConfig",
         "rp2build.train.check_shards:run",
+        "check_shards",
         needs=("torch", "train"),
     ),
 }

@@ -24,7 +24,7 @@ CORE = {"numpy", "scipy", "pyarrow", "opencv-python-headless", "tqdm"}
 def test_top_level_pipelines_are_the_packaged_ones():
     packaged = {p.name: p.read_bytes() for p in sorted(PACKAGED_PIPELINES.glob("*.toml"))}
     top = {p.name: p.read_bytes() for p in sorted((REPO / "pipelines").glob("*.toml"))}
-    assert set(packaged) == {"mini.toml", "rp2_waymo.toml"}
+    assert set(packaged) == {"check_shards.toml", "mini.toml", "rp2_waymo.toml"}
     differ = sorted(n for n in packaged.keys() | top.keys() if packaged.get(n) != top.get(n))
     assert not differ, (f"pipelines/{differ} differ from rp2build/pipelines/ (the wheel ships the latter): make them "
                         "equal, e.g. cp pipelines/*.toml rp2build/pipelines/")

@@ -88,3 +88,21 @@ def test_bootstrap_is_over_segments():
 def test_config_of_the_command_line():
     cfg = check_shards.build_config(CheckShardsConfig, {"data": "d", "models": ("gammanet",)})
     assert cfg.models == ("gammanet",) and cfg.steps == 600 and cfg.geometry_seeds == 3
+
+
+def test_check_preset_validates_on_moving_segments_of_every_scene():
+    """The check-shards preset: >= 3 moving validation segments over city, suburb, highway and night; a tuning
+    split (testing) that is neither training nor validation; its pipeline table builds the command's config."""
+    from rp2build.config import build_config, load_pipeline
+    from rp2build.sources.synthetic.config import SynthConfig, resolve_segments
+
+    specs = resolve_segments(SynthConfig(preset="check"))
+    val = [s for s in specs if s.split == "validation"]
+    assert len(val) >= 3 and all(s.speed_mps > 0 for s in val)
+    assert {s.scene for s in val} == {"city", "suburb", "highway", "night"}
+    assert {s.scene for s in specs if s.split == "training"} == {"city", "suburb", "highway", "night"}
+    assert [s.split for s in specs].count("testing") >= 1
+    pipeline = load_pipeline("check_shards")
+    assert "testing" in pipeline["extract"]["splits"]
+    cfg = build_config(CheckShardsConfig, {"data": "d", **pipeline["check_shards"]})
+    assert cfg.geometry_seeds >= 3 and set(cfg.geometry_corruptions) >= {"T_x0.5", "cx_+20px"}

@@ -40,9 +40,11 @@ class SynthConfig:
     """Options of ``rp2build synth``: a synthetic drive written in the Waymo v2 Parquet layout."""
 
     out: str = field(default="data/synthetic", metadata={"help": "output root (ROOT/<split>/<component>/...)"})
-    preset: Literal["none", "mini"] = field(
-        default="none", metadata={"help": "'mini': the make-dataset mix (6 segments, both splits, 960x640)"}
-    )
+    preset: Literal["none", "mini", "check"] = field(
+        default="none",
+        metadata={"help": "'mini': the make-dataset mix (6 segments, both splits, 960x640); 'check': the "
+                          "check-shards mix (10 segments: 4 training, 4 moving validation, 2 testing for tuning)"},
+    )  # fmt: skip
     segments: int = field(default=1, metadata={"help": "number of segments"})
     frames: int = field(default=12, metadata={"help": "frames per segment (10 Hz)"})
     split: Literal["training", "validation", "testing"] = field(default="training", metadata={"help": "split"})
@@ -139,6 +141,33 @@ _MINI = (
 MINI_FRAMES = 10
 MINI_SIZE_PX = (960, 640)
 
+#: The ``check`` preset (``pipelines/check_shards.toml``): four training segments, one per scene; four *moving*
+#: validation segments covering city, suburb, highway and night (``check-shards`` reports on them); two testing
+#: segments that are neither (the tuning split: tune on ``test``, report on ``val``). Same size as ``mini``.
+_CHECK = (
+    dict(split="training", speed_mps=8.0, time_of_day="Day", location="location_sf", weather="sunny",
+         pedestrians=7, grade_percent=-1.0, cross_slope_percent=1.0),
+    dict(split="training", speed_mps=10.0, time_of_day="Day", location="location_phx", weather="sunny",
+         pedestrians=1, grade_percent=2.0, cross_slope_percent=0.0),
+    dict(split="training", speed_mps=24.0, time_of_day="Day", location="location_other", weather="sunny",
+         pedestrians=0, grade_percent=2.5, cross_slope_percent=1.5),
+    dict(split="training", speed_mps=9.0, time_of_day="Night", location="location_phx", weather="sunny",
+         pedestrians=2, grade_percent=0.5, cross_slope_percent=0.0),
+    dict(split="validation", speed_mps=7.0, time_of_day="Day", location="location_sf", weather="rain",
+         pedestrians=8, grade_percent=1.5, cross_slope_percent=-1.0),
+    dict(split="validation", speed_mps=11.0, time_of_day="Dawn/Dusk", location="location_phx", weather="sunny",
+         pedestrians=2, grade_percent=-2.0, cross_slope_percent=0.5),
+    dict(split="validation", speed_mps=27.0, time_of_day="Day", location="location_other", weather="sunny",
+         pedestrians=0, grade_percent=-1.5, cross_slope_percent=2.0),
+    dict(split="validation", speed_mps=10.0, time_of_day="Night", location="location_sf", weather="sunny",
+         pedestrians=3, grade_percent=1.0, cross_slope_percent=0.0),
+    dict(split="testing", speed_mps=9.0, time_of_day="Day", location="location_phx", weather="sunny",
+         pedestrians=1, grade_percent=-0.5, cross_slope_percent=0.5),
+    dict(split="testing", speed_mps=6.0, time_of_day="Day", location="location_sf", weather="sunny",
+         pedestrians=6, grade_percent=0.0, cross_slope_percent=-1.5),
+)  # fmt: skip
+CHECK_FRAMES = 10
+
 
 def segment_seed(seed: int, index: int) -> int:
     """The seed of segment ``index`` of a run with ``seed`` (a 63-bit integer)."""
@@ -176,7 +205,7 @@ def _check(cfg: SynthConfig) -> None:
         raise bad(f"lidar_noise_m must be in [0, 0.2], got {cfg.lidar_noise_m}")
     for name, allowed in (("time_of_day", ("Day", "Dawn/Dusk", "Night")), ("weather", ("sunny", "rain")),
                           ("location", ("location_sf", "location_phx", "location_other")),
-                          ("preset", ("none", "mini"))):  # fmt: skip
+                          ("preset", ("none", "mini", "check"))):  # fmt: skip
         if getattr(cfg, name) not in allowed:
             raise bad(f"{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
 
@@ -191,8 +220,9 @@ def resolve_segments(cfg: SynthConfig) -> list[SegmentSpec]:
                 cross_slope_percent=float(cfg.cross_slope_percent), moving_cars=int(cfg.moving_cars),
                 lidar_noise_m=float(cfg.lidar_noise_m), wild=bool(cfg.wild), split=cfg.split)  # fmt: skip
     variants: list[dict] = [dict(base) for _ in range(cfg.segments)]
-    if cfg.preset == "mini":
-        variants = [dict(base, frames=MINI_FRAMES, width=MINI_SIZE_PX[0], height=MINI_SIZE_PX[1], **v) for v in _MINI]
+    if cfg.preset in ("mini", "check"):
+        mix, frames = (_MINI, MINI_FRAMES) if cfg.preset == "mini" else (_CHECK, CHECK_FRAMES)
+        variants = [dict(base, frames=frames, width=MINI_SIZE_PX[0], height=MINI_SIZE_PX[1], **v) for v in mix]
     out = []
     for i, v in enumerate(variants):
         seed = segment_seed(cfg.seed, i)
