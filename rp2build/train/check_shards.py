@@ -442,6 +442,8 @@ def _margins(config: CheckShardsConfig, out_dir: Path, report: dict[str, Any], c
     if "rpanet" not in methods:
         checks.append({"check": "rpanet beats every baseline", "status": "SKIP", "reason": "rpanet not trained"})
         return
+    if config.pna:
+        report["pa_pna"] = pa_pna(config, out_dir, ec)
     rp = methods["rpanet"]["overall"]["bins"]
     keys = [f"h<{b:g}" for b in ec.height_bins_m] + ["d<30"]
     for other in (m for m in methods if m != "rpanet"):
@@ -453,14 +455,35 @@ def _margins(config: CheckShardsConfig, out_dir: Path, report: dict[str, Any], c
                                                         for k in lost)) if lost else ""})  # fmt: skip
 
 
+def pa_pna(config: CheckShardsConfig, out_dir: Path, ec: EvalConfig) -> dict[str, Any]:
+    """RPANet with the stored plane and H (PA) and with those of :class:`rp2build.train.pna.PlaneNet` (PNA)."""
+    from rp2build.train import pna
+
+    rpanet, state = trainer.load_model(out_dir / "rpanet" / "last.pt")
+    scale = float(state["config"]["scale"])
+    plane_net, last = pna.train_pna(config.data, config.train_split, scale, config.pna_steps, config.batch_size,
+                                    config.seed, config.pna_channels)  # fmt: skip
+    torch.save(plane_net.state_dict(), out_dir / "plane_net.pt")
+    pa: dict[str, SegmentErrors] = {}
+    pn: dict[str, SegmentErrors] = {}
+    for item, f_pa, g_pa, f_pna, g_pna in pna.predictions_pa_pna(rpanet, plane_net, config.data, config.val_split,
+                                                                 scale, config.limit_val, config.batch_size):
+        add_sample(pa, item["segment"], f_pa, g_pa, ec)
+        add_sample(pn, item["segment"], f_pna, g_pna, ec)
+    return {"training_losses_last_step": last,
+            "plane_errors_val": pna.plane_errors(plane_net, config.data, config.val_split, scale, config.limit_val),
+            "methods": {"rpanet PA": summarise(pa, ec, config.bootstrap, config.confidence, config.seed),
+                        "rpanet PNA": summarise(pn, ec, config.bootstrap, config.confidence, config.seed)}}
+
+
 def _cell(b: dict[str, Any]) -> str:
     if b["mae"] is None:
         return "-"
     return f"{b['mae']:.3f} ({b['median']:.3f}) [{b['ci'][0]:.3f}, {b['ci'][1]:.3f}]"
 
 
-def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]]]]:
-    methods = report["methods"]
+def _tables(report: dict[str, Any], key: str = "methods") -> list[tuple[str, list[str], list[list[str]]]]:
+    methods = report["pa_pna"]["methods"] if key == "pa_pna" else report[key]
     groups = list(next(iter(methods.values())))
     out = []
     for group in groups:
@@ -479,7 +502,10 @@ def _tables(report: dict[str, Any]) -> list[tuple[str, list[str], list[list[str]
 
 def text_tables(report: dict[str, Any]) -> str:
     """Every group (overall, each scene) as a text table: MAE (median) [bootstrap interval] in metres per bin."""
-    return "".join(f"{group}\n" + evaluate.text_table(h, r) for group, h, r in _tables(report))
+    text = "".join(f"{group}\n" + evaluate.text_table(h, r) for group, h, r in _tables(report))
+    if "pa_pna" in report:
+        text += "".join(f"PA / PNA, {group}\n" + evaluate.text_table(h, r) for group, h, r in _tables(report, "pa_pna"))
+    return text
 
 
 def markdown(report: dict[str, Any]) -> str:
@@ -516,6 +542,14 @@ def markdown(report: dict[str, Any]) -> str:
                   f"MAE (median) [{cfg['confidence']:.0%} bootstrap interval over segments, {cfg['bootstrap']} "
                   "resamples] in metres; `behind`: points with gamma + n.K^-1 p <= 0, counted at 80 m.\n"]
         for group, h, r in _tables(report):
+            parts += [f"### {group}\n", evaluate.markdown_table(h, r)]
+    if "pa_pna" in report:
+        pe = report["pa_pna"]["plane_errors_val"]
+        parts += ["## PA and PNA\n", "RPANet with the stored plane and homography (PA) and with the plane-and-pose "
+                  f"network's (PNA; {cfg['pna_steps']} steps). Its errors on the validation split: normal "
+                  f"{pe['normal_deg']:.2f} deg, camera height {pe['height_m']:.3f} m, homography "
+                  f"{pe['homography_px']:.2f} px at the network's scale.\n"]
+        for group, h, r in _tables(report, "pa_pna"):
             parts += [f"### {group}\n", evaluate.markdown_table(h, r)]
     return "\n".join(parts)
 

@@ -136,5 +136,8 @@ class CheckShardsConfig:
     geometry_corruptions: tuple[str, ...] = _f(
         ("T_x0.5", "T_x2", "cx_+20px", "cx_-20px"), "consistent corruptions the clean copy must beat"
     )
+    pna: bool = _f(True, "with margins: train the plane-and-pose network and evaluate RPANet with its H (PNA) and PA")
+    pna_steps: int = _f(300, "optimiser steps of the plane-and-pose network")
+    pna_channels: int = _f(16, "encoder channels of the plane-and-pose network")
     verify_data: bool = _f(True, "run verify's photometric-optimum data check per segment on every split")
     progress: bool = _f(True, "show progress bars")
