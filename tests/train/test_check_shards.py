@@ -106,3 +106,21 @@ def test_check_preset_validates_on_moving_segments_of_every_scene():
     assert "testing" in pipeline["extract"]["splits"]
     cfg = build_config(CheckShardsConfig, {"data": "d", **pipeline["check_shards"]})
     assert cfg.geometry_seeds >= 3 and set(cfg.geometry_corruptions) >= {"T_x0.5", "cx_+20px"}
+
+
+def test_untrained_rpanet_fails_the_margins_and_every_method_is_reported(tiny_dataset, tmp_path):
+    """0 steps: RPANet predicts gamma = 0 everywhere, so it cannot beat ``zero``: the check must say FAIL."""
+    out = tmp_path / "check"
+    code = check_shards.main(["--data", str(tiny_dataset), "--out-dir", str(out), "--steps", "0", "--scale", "0.5",
+                              "--channels", "8", "--no-learned-geometry", "--threads", "1", "--no-progress",
+                              "--bootstrap", "50", "--pna-steps", "0", "--pna-channels", "8"])  # fmt: skip
+    report = json.loads((out / "report.json").read_text())
+    assert code == 1 and not report["ok"]
+    status = {c["check"]: c["status"] for c in report["checks"]}
+    assert status["rpanet beats zero on h<0.1, h<0.3, h<0.5, h<1, d<30 (MAE)"] == "FAIL"
+    assert set(report["methods"]) == {"zero", "cell_prior", "geometry", "rpanet", "gammanet", "targetnet"}
+    assert set(report["methods"]["geometry"]) == {"overall", "scene:highway"}
+    bins = report["methods"]["cell_prior"]["overall"]["bins"]
+    assert all(b["median"] is not None and b["ci"] is not None for b in bins.values())
+    assert set(report["pa_pna"]["methods"]) == {"rpanet PA", "rpanet PNA"}
+    assert "## PA and PNA" in (out / "report.md").read_text()

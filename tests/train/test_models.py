@@ -32,3 +32,18 @@ def test_stop_gradient_on_the_warped_branch(stop):
         assert warped.grad is None or float(warped.grad.abs().sum()) == 0.0
     else:
         assert float(warped.grad.abs().sum()) > 0
+
+
+def test_targetnet_sees_only_the_target():
+    import torch
+
+    from rp2build.train.models import ModelSpec, make_model
+
+    torch.manual_seed(0)
+    net = make_model(ModelSpec(model="targetnet", channels=8))
+    for p in net.parameters():  # leave the zero-initialised output layer's regime: random weights everywhere
+        torch.nn.init.normal_(p, std=0.1)
+    t = torch.rand(1, 3, 32, 64)
+    a = net(t, torch.rand(1, 3, 32, 64))
+    b = net(t, torch.rand(1, 3, 32, 64))
+    assert a.shape == (1, 1, 32, 64) and torch.equal(a, b) and a.abs().max() > 0
