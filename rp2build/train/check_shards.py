@@ -391,8 +391,9 @@ def check(config: CheckShardsConfig) -> dict[str, Any]:
         lg = learned_geometry_test(config, out_dir)
         report["learned_geometry"] = lg
         for c in lg["comparisons"]:
-            checks.append({"check": f"learned geometry: clean beats {c['corruption']} on {c['bin']} by more than the "
-                                    f"seed spread ({c['clean']:.3f} vs {c['corrupted']:.3f} m, margin "
+            checks.append({"check": f"learned geometry: the shards as given beat their {c['corruption']} copy on "
+                                    f"{c['bin']} by more than the seed spread ({c['clean']:.3f} vs "
+                                    f"{c['corrupted']:.3f} m, margin "
                                     f"{c['margin']:.3f}, spread {c['spread']:.3f})", "status": _status(c["ok"])})
 
     if config.margins:

@@ -45,7 +45,7 @@ def test_consistently_corrupted_fixture_fails(tmp_path, wrong, mirror, capsys):
     assert code == 1 and not report["ok"]
     learned = _learned(report)
     assert learned and all(c["status"] == "FAIL" for c in learned), report["checks"]
-    assert "FAIL learned geometry: clean beats " + mirror in capsys.readouterr().out
+    assert "FAIL learned geometry: the shards as given beat their " + mirror in capsys.readouterr().out
 
 
 def test_corrupted_copy_is_consistent(tiny_dataset, tmp_path):
