@@ -24,6 +24,8 @@ from rp2build.config import (
 )
 
 _SHARED = ("sampling", "scenes", "execution")
+#: Tables of commands that are not part of a build (``rp2build check-shards`` reads ``[check_shards]``): not errors.
+_OTHER_COMMANDS = ("train", "eval", "check_shards")
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,8 @@ class RunConfig:
 def stage_configs(config: RunConfig) -> dict[str, Any]:
     """The typed config of each stage, resolved from the pipeline file, in run order."""
     pipeline = load_pipeline(config.config)
-    unknown = sorted(set(pipeline) - {"extract", "fit_planes", "build_samples", "make_splits", "verify", *_SHARED})
+    unknown = sorted(set(pipeline) - {"extract", "fit_planes", "build_samples", "make_splits", "verify", *_SHARED,
+                                      *_OTHER_COMMANDS})  # fmt: skip
     if unknown:
         from rp2build.errors import ConfigError
 

@@ -124,3 +124,21 @@ def test_untrained_rpanet_fails_the_margins_and_every_method_is_reported(tiny_da
     assert all(b["median"] is not None and b["ci"] is not None for b in bins.values())
     assert set(report["pa_pna"]["methods"]) == {"rpanet PA", "rpanet PNA"}
     assert "## PA and PNA" in (out / "report.md").read_text()
+
+
+def test_verify_data_hook_fails_a_consistently_wrong_fixture(tiny_dataset, tmp_path):
+    """verify's photometric optimum per segment (issue 11's module; skipped until it is merged)."""
+    pytest.importorskip("rp2build.stages.verify_data")
+    clean = check_shards.verify_data_checks(tiny_dataset)
+    assert clean["available"] and clean["failed"] == [] and len(clean["checked"]) == 3
+    wrong = check_shards.verify_data_checks(write_dataset(tmp_path / "wrong", translation_scale=0.5))
+    assert len(wrong["failed"]) == 3
+    assert all(any(c == "data_photometric" for c, _ in s["failures"]) for s in wrong["segments"].values())
+
+
+def test_the_check_preset_pipeline_builds(tmp_path):
+    """``rp2build run --config check_shards`` accepts the file (its [check_shards] table is not a build table)."""
+    from rp2build.stages.pipeline import RunConfig, stage_configs
+
+    configs = stage_configs(RunConfig(input=str(tmp_path), out=str(tmp_path / "out"), config="check_shards"))
+    assert configs["extract"].splits == ("training", "validation", "testing")

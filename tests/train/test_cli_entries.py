@@ -27,9 +27,10 @@ ENTRIES = {
         positional=("out",),
     ),
     "check-shards": cli.Command(
-        "train RPANet and GammaNet, evaluate them with the zero and geometry baselines, check the margins",
+        "geometry checks that fail on corrupted shards, then RPANet against every baseline on held-out segments",
         "rp2build.train.config:CheckShardsConfig",
         "rp2build.train.check_shards:run",
+        "check_shards",
     ),
 }
 
@@ -58,6 +59,8 @@ def test_preview_and_check_shards_options(commands):
     )
     cfg = cli.config_from_argv("check-shards", ["--data", "OUT", "--models", "rpanet", "--steps", "10"])
     assert cfg == CheckShardsConfig(data="OUT", models=("rpanet",), steps=10)
+    cfg = cli.config_from_argv("check-shards", ["--config", "check_shards", "--data", "OUT", "--geometry-seeds", "4"])
+    assert cfg.geometry_seeds == 4 and cfg.geometry_corruptions == ("T_x0.5", "T_x2", "cx_+20px", "cx_-20px")
 
 
 def test_help_builds_for_every_entry(commands, capsys):
