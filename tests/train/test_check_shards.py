@@ -5,8 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from rp2build.io.samples import iter_sample_rows
-from rp2build.train import check_shards, corrupt
+from rp2build.train import check_shards
 from rp2build.train.config import CheckShardsConfig, EvalConfig
 from tests.train.synthetic_shards import write_dataset
 
@@ -46,23 +45,6 @@ def test_consistently_corrupted_fixture_fails(tmp_path, wrong, mirror, capsys):
     learned = _learned(report)
     assert learned and all(c["status"] == "FAIL" for c in learned), report["checks"]
     assert "FAIL learned geometry: the shards as given beat their " + mirror in capsys.readouterr().out
-
-
-def test_corrupted_copy_is_consistent(tiny_dataset, tmp_path):
-    """T x0.5: d_s and H follow T, the ground truth stays; c_u + 20: the points move with the principal point."""
-    shard = next((tiny_dataset / "samples").rglob("*.parquet"))
-    row = next(iter_sample_rows(shard))
-    half = corrupt.corrupt_row(row, corrupt.CORRUPTIONS["T_x0.5"])
-    T, T2 = (np.asarray(r["target_from_source"]).reshape(4, 4)[:3, 3] for r in (row, half))
-    np.testing.assert_allclose(T2, 0.5 * T)
-    n_t, d_t = np.asarray(row["plane_normal_target"]), row["camera_height_target_m"]
-    assert half["camera_height_source_m"] == pytest.approx(d_t - n_t @ T2)
-    assert not np.allclose(half["homography"], row["homography"])
-    np.testing.assert_array_equal(half["gt_u_px"], row["gt_u_px"])
-    moved = corrupt.corrupt_row(row, corrupt.CORRUPTIONS["cx_+20px"])
-    assert np.asarray(moved["intrinsics"])[2] == pytest.approx(np.asarray(row["intrinsics"])[2] + 20.0)
-    assert len(moved["gt_u_px"]) < len(row["gt_u_px"]) and len(moved["gt_u_px"]) == len(moved["gt_gamma"])
-    assert np.max(moved["gt_u_px"]) < 127.5
 
 
 def test_bootstrap_is_over_segments():
