@@ -37,7 +37,8 @@ def test_pipeline_by_path_or_packaged_name(tmp_path, monkeypatch):
     (tmp_path / "mini.toml").write_text("[sampling]\n")
     assert pipeline_path("mini.toml") == Path("mini.toml")  # a file of that name wins
     assert pipeline_path("conf/nowhere.toml") == Path("conf/nowhere.toml")  # a path is never a packaged name
-    with pytest.raises(ConfigError, match=r"nope: not found \(nor a packaged pipeline: \['mini', 'rp2_waymo'\]\)"):
+    packaged = r"\['check_shards', 'mini', 'rp2_waymo'\]"
+    with pytest.raises(ConfigError, match=r"nope: not found \(nor a packaged pipeline: " + packaged + r"\)"):
         pipeline_path("nope")
 
 
