@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import sys
 import typing
 from collections.abc import Sequence
@@ -331,6 +332,9 @@ def learned_geometry_test(config: CheckShardsConfig, out_dir: Path) -> dict[str,
         copy = corrupt.corrupted_copy(config.data, out_dir / "geometry" / v.name / "data", v)
         for seed in range(config.geometry_seeds):
             run_dir = out_dir / "geometry" / v.name / f"seed{seed}"
+            ckpt = run_dir / "last.pt"
+            if ckpt.is_file() and ckpt.stat().st_mtime_ns < (copy / ".done").stat().st_mtime_ns:
+                shutil.rmtree(run_dir)  # trained on an older copy: the trainer would resume from it
             _train(config, copy, run_dir, config.geometry_model, seed=seed, steps=config.geometry_steps,
                    scale=config.geometry_scale, channels=config.geometry_channels, weight_sparse=0.0, augment=False,
                    ema_decay=0.0, progress=False)  # fmt: skip

@@ -102,18 +102,23 @@ def corrupted_copy(data: str | Path, out: str | Path, corruption: Corruption) ->
     """Write a copy of the dataset ``data`` with every shard row corrupted; manifests and ``dataset.json`` copied.
 
     Rows keep their shard and position, so the split manifests stay valid. A finished copy (``out/.done`` naming
-    the same corruption) is reused.
+    the same corruption and the same source files: path, size and modification time of every shard and manifest)
+    is reused; anything else is rewritten.
 
     Raises:
         InputError: ``data`` has no ``samples/`` or no ``splits/``.
     """
     data, out = Path(data), Path(out)
-    marker = out / ".done"
-    if marker.is_file() and json.loads(marker.read_text()).get("corruption") == corruption.name:
-        return out
     shards = sorted((data / "samples").rglob("*.parquet"))
     if not shards or not (data / "splits").is_dir():
         raise InputError("no samples/*.parquet or no splits/ to copy", path=str(data))
+    sources = [[p.relative_to(data).as_posix(), p.stat().st_size, p.stat().st_mtime_ns]
+               for p in [*shards, *sorted((data / "splits").glob("*.jsonl"))]]  # fmt: skip
+    stamp = {"corruption": corruption.name, "source": str(data), "files": sources}
+    marker = out / ".done"
+    if marker.is_file() and json.loads(marker.read_text()) == stamp:
+        return out
+    marker.unlink(missing_ok=True)
     for shard in shards:
         rel = shard.relative_to(data)
         new = [corrupt_row(r, corruption) for r in iter_sample_rows(shard)]
@@ -123,5 +128,5 @@ def corrupted_copy(data: str | Path, out: str | Path, corruption: Corruption) ->
     shutil.copytree(data / "splits", out / "splits")
     if (data / "dataset.json").is_file():
         shutil.copy2(data / "dataset.json", out / "dataset.json")
-    write_json(marker, {"corruption": corruption.name, "source": str(data)})
+    write_json(marker, stamp)
     return out

@@ -33,3 +33,17 @@ def test_corrupted_copy_is_a_readable_dataset_and_is_reused(tiny_dataset, tmp_pa
     stamp = (out / ".done").stat().st_mtime_ns
     corrupt.corrupted_copy(tiny_dataset, out, corrupt.CORRUPTIONS["T_x2"])
     assert (out / ".done").stat().st_mtime_ns == stamp
+
+
+def test_corrupted_copy_is_rewritten_when_its_source_changes(tmp_path):
+    import os
+
+    from tests.train.synthetic_shards import write_dataset
+
+    data = write_dataset(tmp_path / "data", segments=(("validation", "seg_v", "city", 1),))
+    out = corrupt.corrupted_copy(data, tmp_path / "copy", corrupt.CORRUPTIONS["cx_+20px"])
+    before = (out / ".done").read_text()
+    shard = next((data / "samples").rglob("*.parquet"))
+    os.utime(shard, ns=(shard.stat().st_atime_ns, shard.stat().st_mtime_ns + 10**9))
+    corrupt.corrupted_copy(data, out, corrupt.CORRUPTIONS["cx_+20px"])
+    assert (out / ".done").read_text() != before
