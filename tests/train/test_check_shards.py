@@ -1,28 +1,126 @@
+"""check-shards must fail on consistently broken shards and pass on clean ones (tests that can fail)."""
+
 import json
 
+import numpy as np
+import pytest
+
 from rp2build.train import check_shards
-from rp2build.train.config import CheckShardsConfig
+from rp2build.train.config import CheckShardsConfig, EvalConfig
+from tests.train.synthetic_shards import write_dataset
+
+#: The learned geometry test, small: 64 x 32 images, 8 channels, 60 steps, 3 seeds (measured: the clean fixture
+#: wins by 5-20x the seed spread; a consistently wrong one loses by as much).
+FAST = ["--steps", "2", "--batch-size", "4", "--no-margins", "--no-verify-data", "--geometry-steps", "60",
+        "--geometry-scale", "0.5", "--geometry-channels", "8", "--threads", "1", "--no-progress"]  # fmt: skip
 
 
-def test_check_shards_runs_end_to_end_and_reports(tiny_dataset, tmp_path, capsys):
-    out = tmp_path / "check"
-    code = check_shards.main(["--data", str(tiny_dataset), "--out-dir", str(out), "--steps", "3", "--batch-size", "2",
-                              "--scale", "0.5", "--models", "rpanet", "--no-progress"])  # fmt: skip
-    report = json.loads((out / "report.json").read_text())
-    assert code == (0 if report["ok"] else 1)
-    names = [r["name"] for r in report["evaluation"]]
-    assert names == ["zero", "geometry", "rpanet"]
-    checks = {c["check"]: c["ok"] for c in report["checks"]}
-    assert checks["stored gamma explains the images off the road better than gamma = 0 or flipped T"]
-    assert any(k.startswith("rpanet height_mae_m h<1") for k in checks)
-    c = report["geometry_consistency"]
-    assert c["stored_gamma"] < c["zero_gamma"] and c["stored_gamma"] < c["flipped_T"]
-    assert c["stored_gamma_off_road"] < c["zero_gamma_off_road"] < c["flipped_T_off_road"] + 1.0
-    md = (out / "report.md").read_text()
-    assert "| rpanet |" in md and "## Checks" in md
-    assert "PASS stored gamma explains" in capsys.readouterr().out
+def _run(data, out, corruptions):
+    code = check_shards.main(["--data", str(data), "--out-dir", str(out), *FAST, "--geometry-corruptions",
+                              *corruptions])  # fmt: skip
+    return code, json.loads((out / "report.json").read_text())
+
+
+def _learned(report):
+    return [c for c in report["checks"] if c["check"].startswith("learned geometry")]
+
+
+def test_clean_fixture_passes(tiny_dataset, tmp_path):
+    code, report = _run(tiny_dataset, tmp_path / "check", ["T_x0.5", "cx_+20px"])
+    learned = _learned(report)
+    assert len(learned) == 4 and all(c["status"] == "PASS" for c in learned), report["checks"]
+    assert code == 0 and report["ok"]
+    stats = report["learned_geometry"]["stats"]
+    assert len(stats["clean"]["h<1"]["runs"]) == 3
+    md = (tmp_path / "check" / "report.md").read_text()
+    assert "## Learned geometry test" in md and "PASS learned geometry" in md
+
+
+@pytest.mark.parametrize("wrong, mirror", [({"translation_scale": 0.5}, "T_x2"),
+                                           ({"principal_shift_px": 20.0}, "cx_-20px")])  # fmt: skip
+def test_consistently_corrupted_fixture_fails(tmp_path, wrong, mirror, capsys):
+    data = write_dataset(tmp_path / "wrong", **wrong)
+    code, report = _run(data, tmp_path / "check", [mirror])
+    assert code == 1 and not report["ok"]
+    learned = _learned(report)
+    assert learned and all(c["status"] == "FAIL" for c in learned), report["checks"]
+    assert "FAIL learned geometry: the shards as given beat their " + mirror in capsys.readouterr().out
+
+
+def test_bootstrap_is_over_segments():
+    """One segment far off and one exact: the interval spans both; with one segment it collapses to the MAE."""
+    ec = EvalConfig(data="d")
+    errs = {}
+    for seg, err in (("a", 0.0), ("b", 1.0)):
+        e = check_shards.SegmentErrors("city")
+        e.gt_height_m.append(np.full(100, 0.05))
+        e.height_err_m.append(np.full(100, err))
+        e.gt_depth_m.append(np.full(100, 10.0))
+        e.depth_err_m.append(np.full(100, err))
+        e.samples = 1
+        errs[seg] = e
+    s = check_shards.summarise(errs, ec, 500, 0.9)
+    b = s["overall"]["bins"]["h<0.1"]
+    assert b["mae"] == pytest.approx(0.5) and b["points"] == 200
+    assert b["ci"][0] == pytest.approx(0.0) and b["ci"][1] == pytest.approx(1.0)
+    one = check_shards.summarise({"a": errs["a"]}, ec, 500, 0.9)["overall"]["bins"]["d<30"]
+    assert one["ci"] == [0.0, 0.0] and one["median"] == 0.0
 
 
 def test_config_of_the_command_line():
     cfg = check_shards.build_config(CheckShardsConfig, {"data": "d", "models": ("gammanet",)})
-    assert cfg.models == ("gammanet",) and cfg.steps == 600
+    assert cfg.models == ("gammanet",) and cfg.steps == 600 and cfg.geometry_seeds == 3
+
+
+def test_check_preset_validates_on_moving_segments_of_every_scene():
+    """The check-shards preset: >= 3 moving validation segments over city, suburb, highway and night; a tuning
+    split (testing) that is neither training nor validation; its pipeline table builds the command's config."""
+    from rp2build.config import build_config, load_pipeline
+    from rp2build.sources.synthetic.config import SynthConfig, resolve_segments
+
+    specs = resolve_segments(SynthConfig(preset="check"))
+    val = [s for s in specs if s.split == "validation"]
+    assert len(val) >= 3 and all(s.speed_mps > 0 for s in val)
+    assert {s.scene for s in val} == {"city", "suburb", "highway", "night"}
+    assert {s.scene for s in specs if s.split == "training"} == {"city", "suburb", "highway", "night"}
+    assert [s.split for s in specs].count("testing") >= 1
+    pipeline = load_pipeline("check_shards")
+    assert "testing" in pipeline["extract"]["splits"]
+    cfg = build_config(CheckShardsConfig, {"data": "d", **pipeline["check_shards"]})
+    assert cfg.geometry_seeds >= 3 and set(cfg.geometry_corruptions) >= {"T_x0.5", "cx_+20px"}
+
+
+def test_untrained_rpanet_fails_the_margins_and_every_method_is_reported(tiny_dataset, tmp_path):
+    """0 steps: RPANet predicts gamma = 0 everywhere, so it cannot beat ``zero``: the check must say FAIL."""
+    out = tmp_path / "check"
+    code = check_shards.main(["--data", str(tiny_dataset), "--out-dir", str(out), "--steps", "0", "--scale", "0.5",
+                              "--channels", "8", "--no-learned-geometry", "--threads", "1", "--no-progress",
+                              "--bootstrap", "50", "--pna-steps", "0", "--pna-channels", "8"])  # fmt: skip
+    report = json.loads((out / "report.json").read_text())
+    assert code == 1 and not report["ok"]
+    status = {c["check"]: c["status"] for c in report["checks"]}
+    assert status["rpanet beats zero on h<0.1, h<0.3, h<0.5, h<1, d<30 (MAE)"] == "FAIL"
+    assert set(report["methods"]) == {"zero", "cell_prior", "geometry", "rpanet", "gammanet", "targetnet"}
+    assert set(report["methods"]["geometry"]) == {"overall", "scene:highway"}
+    bins = report["methods"]["cell_prior"]["overall"]["bins"]
+    assert all(b["median"] is not None and b["ci"] is not None for b in bins.values())
+    assert set(report["pa_pna"]["methods"]) == {"rpanet PA", "rpanet PNA"}
+    assert "## PA and PNA" in (out / "report.md").read_text()
+
+
+def test_verify_data_hook_fails_a_consistently_wrong_fixture(tiny_dataset, tmp_path):
+    """verify's photometric optimum per segment (issue 11's module; skipped until it is merged)."""
+    pytest.importorskip("rp2build.stages.verify_data")
+    clean = check_shards.verify_data_checks(tiny_dataset)
+    assert clean["available"] and clean["failed"] == [] and len(clean["checked"]) == 3
+    wrong = check_shards.verify_data_checks(write_dataset(tmp_path / "wrong", translation_scale=0.5))
+    assert len(wrong["failed"]) == 3
+    assert all(any(c == "data_photometric" for c, _ in s["failures"]) for s in wrong["segments"].values())
+
+
+def test_the_check_preset_pipeline_builds(tmp_path):
+    """``rp2build run --config check_shards`` accepts the file (its [check_shards] table is not a build table)."""
+    from rp2build.stages.pipeline import RunConfig, stage_configs
+
+    configs = stage_configs(RunConfig(input=str(tmp_path), out=str(tmp_path / "out"), config="check_shards"))
+    assert configs["extract"].splits == ("training", "validation", "testing")
