@@ -118,7 +118,16 @@ class Caster:
         d = np.einsum("nij,nj->ni", per_ray[:, :3, :3], dirs)
         return np.concatenate([o, d], axis=1).astype(np.float32), per_ray
 
-    def _candidates(self, k: int, origins: np.ndarray, dirs: np.ndarray, object_from_local, groups) -> np.ndarray:
+    @staticmethod
+    def _origin_spread(origins: np.ndarray, groups: np.ndarray | None) -> tuple[np.ndarray, float] | None:
+        """Centre and radius of the ball holding every ray origin (per-ray groups only; None otherwise)."""
+        if groups is None or origins.strides[0] == 0:
+            return None
+        o_mid = 0.5 * (origins.min(axis=0) + origins.max(axis=0))
+        return o_mid, float(np.sqrt(np.max(np.einsum("ij,ij->i", origins - o_mid, origins - o_mid))))
+
+    def _candidates(self, k: int, origins: np.ndarray, dirs: np.ndarray, object_from_local, groups,
+                    spread: tuple[np.ndarray, float] | None = None) -> np.ndarray:  # fmt: skip
         """Indices of the rays that pass through moving object ``k``'s bounding sphere (ahead of the origin)."""
         center_obj, radius = self.spheres[k - 1]
         mats = np.asarray(object_from_local[k - 1], np.float64)
@@ -127,7 +136,24 @@ class Caster:
             center = rot.T @ (center_obj - trans)
         else:
             rot_t = np.transpose(mats[:, :3, :3], (0, 2, 1))
-            center = (np.einsum("gij,gj->gi", rot_t, center_obj - mats[:, :3, 3]))[groups]
+            centers = np.einsum("gij,gj->gi", rot_t, center_obj - mats[:, :3, 3])
+            # Per-ray poses that barely move (a rolling-shutter image): one padded sphere from one origin selects a
+            # superset of the rays far more cheaply; the cast itself stays per ray.
+            c_mid = 0.5 * (centers.min(axis=0) + centers.max(axis=0))
+            pad = float(np.sqrt(np.max(np.sum((centers - c_mid) ** 2, axis=1))))
+            if spread is None:
+                spread = self._origin_spread(origins, groups) or (origins[0], 0.0)
+            o_mid = spread[0]
+            pad += spread[1]
+            if pad < radius:
+                dd = np.einsum("ij,ij->i", dirs, dirs)
+                v = c_mid - o_mid
+                tp = np.einsum("ij,j->i", dirs, v) / dd
+                vv = float(v @ v)
+                r = radius + pad
+                miss2 = vv - tp * tp * dd
+                return np.flatnonzero((miss2 <= r * r) & ((tp * np.sqrt(dd) > -r) | (vv <= r * r)))
+            center = centers[groups]
         dd = np.einsum("ij,ij->i", dirs, dirs)
         if center.ndim == 1 and origins.strides[0] == 0:  # one origin for all rays (a camera)
             v = center - origins[0]
@@ -171,8 +197,9 @@ class Caster:
             best_tri[ok] = prim[ok].astype(np.int64) + self.offsets[best_obj[ok]]
             for k in range(1, count):
                 transforms[k] = np.asarray(object_from_local[k - 1], np.float64)
+        spread = self._origin_spread(origins, groups) if count > 1 else None
         for k in range(0 if not instant else count, count):
-            rows = None if k == 0 else self._candidates(k, origins, dirs, object_from_local, groups)
+            rows = None if k == 0 else self._candidates(k, origins, dirs, object_from_local, groups, spread)
             if rows is not None and rows.size == 0:
                 continue
             o_k = origins if rows is None else origins[rows]
@@ -230,12 +257,13 @@ class Caster:
             rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
             scene = self._instant_scene(object_from_local)
             return scene.test_occlusions(o3d.core.Tensor(rays), tfar=float(t_far)).numpy().astype(bool)
+        spread = self._origin_spread(origins, groups) if count > 1 else None
         for k in range(count):
             if k == 0:
                 rays, _ = self._rays_in(k, origins, dirs, object_from_local, None)
                 out |= self.scenes[k].test_occlusions(o3d.core.Tensor(rays), tfar=float(t_far)).numpy().astype(bool)
                 continue
-            rows = self._candidates(k, origins, dirs, object_from_local, groups)
+            rows = self._candidates(k, origins, dirs, object_from_local, groups, spread)
             if rows.size:
                 g_k = None if groups is None else groups[rows]
                 rays, _ = self._rays_in(k, origins[rows], dirs[rows], object_from_local, g_k)

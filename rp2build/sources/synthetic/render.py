@@ -6,10 +6,10 @@ the generator's own :class:`.optics.CameraModel` gives the ray ``(x, y, 1)`` in 
 (``CAM_FROM_OPTICAL_ROT``), ``vehicle`` (``vehicle_from_cam``) and ``local`` and is cast there. A global-shutter
 image is cast from one pose (the ``pose_timestamp``); a rolling-shutter image from one exact pose **per raw
 column** (the ego pose of the trajectory at that column's time, the moving cars placed at that time too), all
-columns in one batched cast. Shadows of moving cars follow the column time too; headlights use the image's
-pose (lighting only). Textures are functions of the hit
-position (``local`` for static things, the body frame for moving cars), so they stick to the world from frame
-to frame. Output is 8-bit BGR (OpenCV order), encoded as JPEG quality 95.
+columns in one batched cast. Shadows cast by moving cars and headlights use the image's pose time (lighting
+only: a shadow is off by the distance a car moves in half a readout, nothing a truth test looks at). Textures
+are functions of the hit position (``local`` for static things, the body frame for moving cars), so they stick
+to the world from frame to frame. Output is 8-bit BGR (OpenCV order), encoded as JPEG quality 95.
 """
 
 from __future__ import annotations
@@ -192,12 +192,15 @@ class CameraRenderer:
                 hits = self.caster.cast(origin, dirs, object_from_local)
                 rgb = self._shade(hits, dirs, local_from_vehicle, object_from_local, None, lamps)
             else:
-                # (W, R, 3) @ (W, 3, 3): each column's rays turned by its own rotation (a batched matmul).
-                dirs = np.matmul(self.rays_cam[r0:r1].transpose(1, 0, 2), col_rot_t).transpose(1, 0, 2).reshape(-1, 3)
+                # Each column's rays turned by its own rotation: d = R_w r, as three broadcast products (no BLAS).
+                r = self.rays_cam[r0:r1]
+                dirs = (r[..., 0:1] * col_rot_t[:, 0] + r[..., 1:2] * col_rot_t[:, 1]
+                        + r[..., 2:3] * col_rot_t[:, 2]).reshape(-1, 3)  # fmt: skip
                 origins = np.broadcast_to(col_origin[None], (r1 - r0, w, 3)).reshape(-1, 3)
                 groups = np.tile(np.arange(w), r1 - r0)
                 hits = self.caster.cast(origins, dirs, column_object_from_local, groups)
-                rgb = self._shade(hits, dirs, local_from_vehicle, column_object_from_local, groups, lamps)
+                # Shadows (lighting only) of the moving cars use their pose at pose_timestamp: one scene.
+                rgb = self._shade(hits, dirs, local_from_vehicle, object_from_local, None, lamps)
             rgb[~self.valid_ray[r0:r1].reshape(-1)] = 0.0
             out[r0:r1] = rgb.reshape(r1 - r0, w, 3)
 
