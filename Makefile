@@ -9,8 +9,8 @@ MINI_INPUT := $(MINI)/waymo_v2
 MINI_OUT := $(MINI)/dataset
 BENCH := build/bench
 ACCURACY := build/accuracy
-# The named configuration of `make accuracy`: a rolling-shutter FRONT drive at 20 m/s (8 frames, 960x640).
-ACCURACY_SYNTH := --frames 8 --width 960 --height 640 --speed-mps 20 --seed 1 --split training
+# The named configuration of `make accuracy`: a rolling-shutter FRONT drive at 20 m/s (20 frames, 960x640).
+ACCURACY_SYNTH := --frames 20 --width 960 --height 640 --speed-mps 20 --seed 1 --split training
 
 .PHONY: help setup dataset test lint bench check-shards accuracy clean distclean libusb
 

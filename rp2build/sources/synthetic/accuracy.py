@@ -386,11 +386,11 @@ def format_table(labels: list[str], results: list[dict]) -> str:
     rows = [
         ("samples", "samples", "{:.0f}"),
         ("GT px vs exact capture, p95 (px)", "gt_px_p95", "{:.4f}"),
-        ("GT depth vs truth at t*, median |error| (mm)", "gt_depth_median_abs_mm", "{:.3f}"),
+        ("GT depth vs truth at t*, median abs. error (mm)", "gt_depth_median_abs_mm", "{:.3f}"),
         ("GT points matched to a LiDAR point (%)", "gt_matched_share", "{:.2%}"),
         ("GT off the truth depth by > max(10 cm, 2 %) (%)", "gt_off_truth_depth_share", "{:.2%}"),
         ("road alignment of image_source_warped vs truth map, p95 (px)", "road_warp_p95_px", "{:.4f}"),
-        ("homography vs truth road map, p95 (px)", "homography_vs_truth_road_p95_px", "{:.4f}"),
+        ("homography H vs truth road map, p95 (px)", "homography_vs_truth_road_p95_px", "{:.4f}"),
         ("plane normal, labelled frames, max (deg)", "plane_normal_labelled_max_deg", "{:.4f}"),
         ("plane normal, unlabelled frames, p95 (deg)", "plane_normal_unlabelled_p95_deg", "{:.4f}"),
         ("camera height, labelled frames, max (mm)", "camera_height_labelled_max_mm", "{:.3f}"),
@@ -414,7 +414,7 @@ def run(config: AccuracyConfig) -> int:
     results = [measure_build(d, config.truth, config.max_samples) for d in config.data]
     print(format_table(labels, results))
     print("GT px / depth: each GT point against the exact rolling-shutter capture (truth trajectory) of its LiDAR "
-          "point. Road alignment: per 16x16 block of truth road pixels p (truth ray cast at each pixel's raw time), "
+          "point. Road alignment: per block of 16x16 road grid pixels p (truth ray cast at each pixel's raw time), "
           "the shift between image_source_warped(p) and the source sampled at the truth map q(p) (source image / "
           "kernel: " + ", ".join(f"{lab} {r['road_method']}" for lab, r in zip(labels, results, strict=True))
           + "). Homography: |H q(p) - p| on the same pixels.")  # fmt: skip
