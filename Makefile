@@ -73,18 +73,19 @@ bench: $(STAMP)
 # The synthetic drive is written once (synth keeps complete segments); both builds are redone every time.
 # `shutter` is the [build_samples] switch of the rolling-shutter builder; a build without it is global-shutter.
 accuracy: $(STAMP)
-	$(BIN)/rp2build synth --out $(ACCURACY)/waymo_v2 $(ACCURACY_SYNTH) --no-progress
-	rm -rf $(ACCURACY)/auto $(ACCURACY)/global
-	@for s in auto global; do \
-	  if $(BIN)/python -c "import dataclasses as d, rp2build.config as c, sys; \
-	      sys.exit('shutter' not in {f.name for f in d.fields(c.BuildSamplesConfig)})"; then \
-	    sed "s/^\[build_samples\]/[build_samples]\nshutter = \"$$s\"/" pipelines/accuracy.toml > $(ACCURACY)/$$s.toml; \
-	  else cp pipelines/accuracy.toml $(ACCURACY)/$$s.toml; echo "($$s: this builder has no shutter switch)"; fi; \
-	  $(BIN)/rp2build run --input $(ACCURACY)/waymo_v2 --out $(ACCURACY)/$$s --config $(ACCURACY)/$$s.toml \
-	    > $(ACCURACY)/$$s.log 2>&1 || { tail -20 $(ACCURACY)/$$s.log; exit 1; }; \
+	@for d in body rigid; do \
+	  extra=$$( [ $$d = rigid ] && echo "--suspension 0" ); \
+	  $(BIN)/rp2build synth --out $(ACCURACY)/$$d/waymo_v2 $(ACCURACY_SYNTH) $$extra --no-progress || exit 1; \
+	  for s in auto global; do \
+	    rm -rf $(ACCURACY)/$$d/$$s; \
+	    sed "s/^\[build_samples\]/[build_samples]\nshutter = \"$$s\"/" pipelines/accuracy.toml > $(ACCURACY)/$$d/$$s.toml; \
+	    $(BIN)/rp2build run --input $(ACCURACY)/$$d/waymo_v2 --out $(ACCURACY)/$$d/$$s --config $(ACCURACY)/$$d/$$s.toml \
+	      > $(ACCURACY)/$$d/$$s.log 2>&1 || { tail -20 $(ACCURACY)/$$d/$$s.log; exit 1; }; \
+	  done; \
+	  echo; echo "drive: $$d ($(ACCURACY_SYNTH) $$extra)"; \
+	  $(BIN)/rp2build accuracy --truth $(ACCURACY)/$$d/waymo_v2 --data $(ACCURACY)/$$d/auto $(ACCURACY)/$$d/global \
+	    --labels 'shutter = "auto"' 'shutter = "global"' --json-out $(ACCURACY)/$$d/accuracy.json || exit 1; \
 	done
-	$(BIN)/rp2build accuracy --truth $(ACCURACY)/waymo_v2 --data $(ACCURACY)/auto $(ACCURACY)/global \
-	  --labels 'shutter = "auto"' 'shutter = "global"' --json-out $(ACCURACY)/accuracy.json
 
 clean:
 	rm -rf build .pytest_cache .ruff_cache

@@ -65,6 +65,10 @@ class SynthConfig:
     cross_slope_percent: float = field(default=0.0, metadata={"help": "road cross-slope, percent (left up > 0)"})
     moving_cars: int = field(default=2, metadata={"help": "other cars driving (leading, neighbour, oncoming)"})
     lidar_noise_m: float = field(default=0.015, metadata={"help": "LiDAR range noise (std), metres"})
+    suspension: float = field(
+        default=1.0, metadata={"help": "scale of the ego body's pitch/roll oscillation (0: a rigid body, whose "
+                                       "angular velocity is constant over a readout)"}
+    )
     seed: int = field(default=0, metadata={"help": "random seed (same seed: byte-identical files)"})
     wild: bool = field(
         default=False,
@@ -108,6 +112,7 @@ class SegmentSpec:
     lidar_noise_m: float
     wild: bool
     rolling_shutter: bool = True
+    suspension: float = 1.0
 
     @property
     def kind(self) -> str:
@@ -212,6 +217,8 @@ def _check(cfg: SynthConfig) -> None:
         raise bad("grade_percent must be in [-15, 15] and cross_slope_percent in [-8, 8]")
     if cfg.pedestrians < 0 or cfg.moving_cars < 0 or cfg.moving_cars > 8:
         raise bad("pedestrians must be >= 0 and moving_cars in [0, 8]")
+    if not (0.0 <= cfg.suspension <= 3.0):
+        raise bad(f"suspension must be in [0, 3], got {cfg.suspension}")
     if not (0.0 <= cfg.lidar_noise_m <= 0.2):
         raise bad(f"lidar_noise_m must be in [0, 0.2], got {cfg.lidar_noise_m}")
     for name, allowed in (("time_of_day", ("Day", "Dawn/Dusk", "Night")), ("weather", ("sunny", "rain")),
@@ -230,7 +237,8 @@ def resolve_segments(cfg: SynthConfig) -> list[SegmentSpec]:
                 pedestrians=int(cfg.pedestrians), grade_percent=float(cfg.grade_percent),
                 cross_slope_percent=float(cfg.cross_slope_percent), moving_cars=int(cfg.moving_cars),
                 lidar_noise_m=float(cfg.lidar_noise_m), wild=bool(cfg.wild), split=cfg.split,
-                rolling_shutter=not cfg.global_shutter and cfg.format == "waymo")  # fmt: skip
+                rolling_shutter=not cfg.global_shutter and cfg.format == "waymo",
+                suspension=float(cfg.suspension))  # fmt: skip
     variants: list[dict] = [dict(base) for _ in range(cfg.segments)]
     if cfg.preset in ("mini", "check"):
         mix, frames = (_MINI, MINI_FRAMES) if cfg.preset == "mini" else (_CHECK, CHECK_FRAMES)

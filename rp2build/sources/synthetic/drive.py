@@ -125,7 +125,7 @@ class Drive:
         self.layout = make_layout(spec.kind, rng)
         lane = int(rng.integers(self.layout.lanes_right))
         moving = spec.speed_mps > 0.0
-        scale = min(1.0, spec.speed_mps / 5.0)
+        scale = min(1.0, spec.speed_mps / 5.0) * spec.suspension
         susp = Suspension(
             pitch_amp_rad=float(np.deg2rad(rng.uniform(0.3, 0.5)) * scale), pitch_freq_hz=float(rng.uniform(1.1, 1.6)),
             pitch_phase_rad=float(rng.uniform(0, 2 * np.pi)),
