@@ -264,3 +264,86 @@ def test_remap_undistorts_a_rendered_pattern(front):
     inside = np.isfinite(out.ravel())
     assert inside.mean() > 0.95
     assert np.nanmax(err[inside]) < 0.02
+
+
+# --- rational_polynomial (8 coefficients) and equidistant (OpenCV fisheye, 4) ---------------------------------------
+
+#: A wide rational_polynomial lens (k4..k6 non-zero) and a fisheye (146 degrees across the diagonal), 960 x 640.
+RATIONAL = dict(K=np.array([[620.0, 0.0, 481.3], [0.0, 618.5, 317.9], [0.0, 0.0, 1.0]]), width_px=960, height_px=640,
+                distortion=np.array([0.30, -0.03, 0.0009, -0.0007, 0.004, 0.52, 0.03, 0.001]),
+                model="rational_polynomial")  # fmt: skip
+FISHEYE = dict(K=np.array([[420.0, 0.0, 478.6], [0.0, 419.2, 322.4], [0.0, 0.0, 1.0]]), width_px=960, height_px=640,
+               distortion=np.array([0.05, -0.01, 0.002, -0.0003]), model="equidistant")  # fmt: skip
+
+
+@pytest.fixture(params=["rational_polynomial", "equidistant"])
+def lens(request):
+    return Intrinsics(**(RATIONAL if request.param == "rational_polynomial" else FISHEYE))
+
+
+def opencv_project(intr, pts):
+    if intr.model == "equidistant":
+        got, _ = cv2.fisheye.projectPoints(pts[:, None, :], np.zeros(3), np.zeros(3), intr.K, intr.distortion)
+    else:
+        got, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), intr.K, intr.distortion)
+    return got.reshape(-1, 2)
+
+
+def test_models_are_checked_and_kept():
+    for kw in (dict(RATIONAL, distortion=np.zeros(5)), dict(FISHEYE, distortion=np.zeros(5)),
+               dict(RATIONAL, model="kannala_brandt"), dict(RATIONAL, model="plumb_bob")):  # fmt: skip
+        with pytest.raises(ShapeError):
+            Intrinsics(**kw)
+    fish = Intrinsics(**FISHEYE)
+    assert fish.cropped(10, 20, 500, 300).resized(250, 150).model == "equidistant"
+    assert fish != Intrinsics(**dict(FISHEYE, distortion=np.zeros(4)))
+    assert fish.undistorted().model == "plumb_bob" and not fish.undistorted().has_distortion
+    cal = CameraCalibration(camera=1, f_u_px=420.0, f_v_px=419.2, c_u_px=479.1, c_v_px=322.9,
+                            distortion=FISHEYE["distortion"], vehicle_from_cam=np.eye(4), width_px=960, height_px=640)
+    object.__setattr__(cal, "distortion_model", "equidistant")  # a record carrying the model
+    assert Intrinsics.from_calibration(cal) == fish
+    assert camera.distortion_model_of(np.zeros(8)) == "rational_polynomial"
+    with pytest.raises(ShapeError):
+        camera.distort_normalized(np.zeros((1, 2)), np.zeros(6))
+
+
+def test_new_models_project_as_opencv_does(rng, lens):
+    rays = camera.pixel_rays(lens)  # every pixel of the raw image, undistorted
+    pts = rays.reshape(-1, 3)[rng.choice(rays.shape[0] * rays.shape[1], 5000)] * rng.uniform(1.0, 80.0, (5000, 1))
+    np.testing.assert_allclose(camera.project_distorted(lens, pts), opencv_project(lens, pts), atol=1e-6)
+
+
+def test_new_models_round_trip_over_the_full_image(lens):
+    rays = camera.pixel_rays(lens)
+    assert np.isfinite(rays).all()  # every pixel converges (no fold inside the image)
+    vv, uu = np.mgrid[0 : lens.height_px, 0 : lens.width_px]
+    grid = np.column_stack([uu.ravel(), vv.ravel()]).astype(float)
+    back = camera.project_distorted(lens, rays.reshape(-1, 3))
+    assert np.abs(back - grid).max() < 1e-8
+    # and the other way: points anywhere in the view come back from their distorted pixels
+    xy = rays.reshape(-1, 3)[::97, :2]
+    again = camera.undistort_normalized(camera.distort_normalized(xy, lens.distortion), lens.distortion)
+    np.testing.assert_allclose(again, xy, rtol=1e-10, atol=1e-11)
+
+
+def test_new_models_undistort_maps_match_opencv(lens):
+    dst = lens.undistorted().cropped(120, 80, 720, 480).resized(360, 240)
+    map_x, map_y = camera.undistort_crop_resize_maps(lens, dst)
+    if lens.model == "equidistant":
+        cv_x, cv_y = cv2.fisheye.initUndistortRectifyMap(lens.K, lens.distortion, np.eye(3), dst.K, (360, 240),
+                                                         cv2.CV_32FC1)  # fmt: skip
+    else:
+        cv_x, cv_y = cv2.initUndistortRectifyMap(lens.K, lens.distortion, None, dst.K, (360, 240), cv2.CV_32FC1)
+    np.testing.assert_allclose(map_x, cv_x, atol=2e-3)
+    np.testing.assert_allclose(map_y, cv_y, atol=2e-3)
+
+
+def test_new_models_undistort_matches_opencv(rng, lens):
+    uv = rng.uniform([0, 0], [959, 639], size=(300, 2))
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-15)
+    if lens.model == "equidistant":
+        want = cv2.fisheye.undistortPoints(uv[:, None, :], lens.K, lens.distortion, criteria=crit)
+    else:
+        want = cv2.undistortPoints(uv[:, None, :], lens.K, lens.distortion, criteria=crit)
+    got = camera.undistort_normalized(camera.normalize_pixels(lens.K, uv), lens.distortion)
+    np.testing.assert_allclose(got, want.reshape(-1, 2), atol=1e-7)
