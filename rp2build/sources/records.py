@@ -43,6 +43,8 @@ class CameraCalibration:
         vehicle_from_cam: (4, 4) float64, Waymo ``cam`` frame (x forward, y left, z up) to ``vehicle``.
         width_px, height_px: image size.
         rolling_shutter_direction: Waymo enum (int), kept as read.
+        distortion_model: ``plumb_bob`` (Waymo; ``distortion`` (5,)), or from MCAP ``rational_polynomial``
+            ((8,) ``[k1, k2, p1, p2, k3, k4, k5, k6]``) or ``equidistant`` (OpenCV fisheye, (4,) ``[k1..k4]``).
     """
 
     camera: int
@@ -55,6 +57,7 @@ class CameraCalibration:
     width_px: int
     height_px: int
     rolling_shutter_direction: int = 0
+    distortion_model: str = "plumb_bob"
 
 
 @dataclass(frozen=True)

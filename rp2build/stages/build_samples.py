@@ -236,6 +236,7 @@ def _calibration(d: dict[str, Any]) -> tuple[Intrinsics, np.ndarray]:
     intr = Intrinsics.from_waymo(
         float(d["f_u_px"]), float(d["f_v_px"]), float(d["c_u_px"]), float(d["c_v_px"]),
         np.asarray(d["distortion"], dtype=np.float64), int(d["width_px"]), int(d["height_px"]),
+        d.get("distortion_model", "plumb_bob"),
     )  # fmt: skip
     return intr, orthonormalized(transform_from_waymo(d["vehicle_from_cam"]))
 

@@ -274,6 +274,8 @@ def _calibration_dict(cal: CameraCalibration) -> dict[str, Any]:
         "width_px": int(cal.width_px),
         "height_px": int(cal.height_px),
         "rolling_shutter_direction": int(cal.rolling_shutter_direction),
+        # Only for lenses other than plumb_bob (MCAP rational_polynomial, equidistant).
+        **({"distortion_model": cal.distortion_model} if cal.distortion_model != "plumb_bob" else {}),
     }
 
 

@@ -299,8 +299,8 @@ def test_models_are_checked_and_kept():
     assert fish != Intrinsics(**dict(FISHEYE, distortion=np.zeros(4)))
     assert fish.undistorted().model == "plumb_bob" and not fish.undistorted().has_distortion
     cal = CameraCalibration(camera=1, f_u_px=420.0, f_v_px=419.2, c_u_px=479.1, c_v_px=322.9,
-                            distortion=FISHEYE["distortion"], vehicle_from_cam=np.eye(4), width_px=960, height_px=640)
-    object.__setattr__(cal, "distortion_model", "equidistant")  # a record carrying the model
+                            distortion=FISHEYE["distortion"], vehicle_from_cam=np.eye(4), width_px=960, height_px=640,
+                            distortion_model="equidistant")  # fmt: skip
     assert Intrinsics.from_calibration(cal) == fish
     assert camera.distortion_model_of(np.zeros(8)) == "rational_polynomial"
     with pytest.raises(ShapeError):
