@@ -67,8 +67,9 @@ class McapConfig:
     camera_ids: tuple[int, ...] = _f(
         (1,), "CameraName id given to each image topic (FRONT=1 ...); the first camera's images are the frames"
     )
-    points_topic: str = _f(
-        "/lidar/top/points", "point cloud topic (sensor_msgs/msg/PointCloud2 or foxglove.PointCloud), read as laser TOP"
+    points_topics: tuple[str, ...] = _f(
+        (), "point cloud topics (sensor_msgs/msg/PointCloud2 or foxglove.PointCloud), merged per frame as laser TOP; "
+        "the first is the main LiDAR; empty: every point cloud topic whose frame has a transform (main: the densest)",
     )
     pose_topic: str = _f(
         "/odom",
@@ -83,8 +84,12 @@ class McapConfig:
     )
     world_frame: str = _f("odom", "fixed frame of the ego poses (REP 105: odom or map; z up)")
     base_frame: str = _f("base_link", "the vehicle frame (REP 103: x forward, y left, z up)")
-    base_height_m: float = _f(
-        0.0, "height of base_frame's origin above the road (0 for a frame on the ground such as base_footprint)"
+    base_height_m: float | None = _f(
+        None, "height of base_frame's origin above the road (0 for a frame on the ground such as base_footprint); "
+        "unset: estimated from the LiDAR ground under and ahead of the vehicle (recorded in dataset.json)",
+    )
+    ground_estimate_s: float = _f(
+        2.0, "the ground height is estimated from the main LiDAR's clouds of the first this many seconds"
     )
     camera_frames: Literal["optical", "body"] = _f(
         "optical", "frame of the camera messages: optical (REP 103 *_optical_frame, z forward) or body (x forward)"
@@ -103,8 +108,15 @@ class McapConfig:
     )
     max_pose_gap_s: float = _f(0.5, "interpolate poses only between pose messages at most this far apart (seconds)")
     max_ground_offset_m: float = _f(
-        0.15, "fail when the road in the first LiDAR frame lies further than this from z = 0 of the vehicle frame "
-        "(base_frame not on the ground and base_height_m unset); 0 disables the check",
+        0.03, "warn when a given base_height_m disagrees with the LiDAR ground by more than this (metres)"
+    )
+    readout_s: tuple[float, ...] = _f(
+        (), "rolling-shutter readout duration of each camera, same order as camera_ids (seconds; empty or 0: a "
+        "global shutter); the image stamp is then the time its first row or column is read",
+    )
+    readout_directions: tuple[str, ...] = _f(
+        (), "readout direction of each camera with a readout: left_to_right, right_to_left, top_to_bottom or "
+        "bottom_to_top (empty: left_to_right)",
     )
     use_log_time: bool = _f(False, "time messages by their MCAP log time instead of their header stamp")
     recording_split: Literal["training", "validation", "testing"] = _f(

@@ -597,6 +597,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                 image_writer.add(_images_table({(t, cam): jpeg}))
         sizes["images.parquet"] = (unit / "images.parquet").stat().st_size
         inputs = _input_paths(segment)
+        notes = segment.notes() if hasattr(segment, "notes") else None  # what an MCAP source found out
     finally:
         spill.close()
         segment.close()
@@ -636,6 +637,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "lidar_frames": len(kept),
         "lidar_points": int(sum(kept.values())),
         "skipped": dict(sorted(plan.skipped.items())),
+        **({"source": notes} if notes else {}),
     }
     tqdm.write(
         f"rp2build extract: {task.split}/{task.segment}: {len(plan.pairs)} pairs, {len(kept)} LiDAR frames, "

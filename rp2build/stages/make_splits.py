@@ -77,6 +77,8 @@ def run(config: MakeSplitsConfig) -> int:
         scene, reason = classify_scene(features, config.scenes)
         scene_of[(split, seg)] = scene
         segments[seg] = {"split": split, "scene": scene, "scene_rule": reason, "features": features.as_dict()}
+        if extract_done[(split, seg)].get("source"):  # what the source found out (MCAP: base height, ...)
+            segments[seg]["source"] = extract_done[(split, seg)]["source"]
         provenance[seg] = info.get("input", {})
 
     manifests: dict[str, list[str]] = {}

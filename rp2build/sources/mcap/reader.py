@@ -54,6 +54,8 @@ from __future__ import annotations
 
 import math
 import os
+import struct
+import sys
 from collections import Counter, deque
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
@@ -65,13 +67,17 @@ import numpy as np
 
 from rp2build.config import McapConfig
 from rp2build.errors import ConfigError, InputError, ShapeError
+from rp2build.geometry.camera import DISTORTION_MODELS, EQUIDISTANT, PLUMB_BOB, RATIONAL_POLYNOMIAL
 from rp2build.geometry.checks import as_camera_matrix
 from rp2build.geometry.frames import OPTICAL_FROM_CAM, invert_rigid, make_transform
+from rp2build.geometry.quaternion import quaternion_from_rotation
 from rp2build.sources.mcap.messages import (
     CALIBRATION,
     CLOUD,
+    FOXGLOVE_SCHEMAS,
     IMAGE,
     POSE,
+    ROS2_SCHEMAS,
     TRANSFORM,
     CalibrationMsg,
     CloudMsg,
@@ -80,6 +86,7 @@ from rp2build.sources.mcap.messages import (
     MessageError,
     PoseMsg,
 )
+from rp2build.sources.mcap.ros2_msgs import short_name
 from rp2build.sources.mcap.tf import PoseTrack, TransformLookupError, TransformTree, frame_name
 from rp2build.sources.records import (
     CAMERA_NAMES,
@@ -94,8 +101,15 @@ from rp2build.sources.records import (
 from rp2build.sources.waymo_schema import SPLITS
 
 TOP = 1
-#: Waymo RollingShutterReadOutDirection GLOBAL_SHUTTER: an MCAP image has one stamp.
+#: Waymo RollingShutterReadOutDirection: GLOBAL_SHUTTER unless the pipeline file gives a camera a readout.
 GLOBAL_SHUTTER = 5
+READOUT_DIRECTIONS: dict[str, int] = {"top_to_bottom": 1, "left_to_right": 2, "bottom_to_top": 3,
+                                      "right_to_left": 4}  # fmt: skip
+#: ``distortion_model`` names of CameraInfo / CameraCalibration, and the model each one is.
+_MODEL_NAMES: dict[str, str] = {"plumb_bob": PLUMB_BOB, "radtan": PLUMB_BOB, "rational_polynomial": RATIONAL_POLYNOMIAL,
+                                "equidistant": EQUIDISTANT, "fisheye": EQUIDISTANT, "kannala_brandt": EQUIDISTANT}
+#: The last bytes of a complete MCAP file (its closing magic).
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: Half-width of the central difference that gives velocities, nanoseconds.
 _VELOCITY_HALF_NS = 10_000_000
 #: Axis tests of the frame conventions (cosines): a camera's "down" must point down, its optical axis must not
@@ -103,9 +117,13 @@ _VELOCITY_HALF_NS = 10_000_000
 _DOWN_MIN = 0.3
 _AXIS_MAX_VERTICAL = 0.9
 _BASE_UP_MIN = 0.8
-#: Ground check: box ahead of the car (metres, vehicle frame) and histogram bin.
-_GROUND_BOX = (3.0, 15.0, 2.5)
+#: Ground estimate: the box under and ahead of the car (x from, x to, |y| below; metres, base frame), the
+#: histogram bin of the first guess, the robust plane fit's inlier band, the clouds used and the points needed.
+_GROUND_BOX = (-4.0, 20.0, 3.0)
 _GROUND_BIN_M = 0.05
+_GROUND_BAND_M = 0.15
+_GROUND_MIN_BAND_M = 0.03
+_GROUND_MAX_CLOUDS = 10
 _GROUND_MIN_POINTS = 200
 
 
@@ -145,23 +163,65 @@ def _check_config(cfg: McapConfig) -> None:
     if len(set(cfg.camera_ids)) != n or any(c not in CAMERA_NAMES for c in cfg.camera_ids):
         raise ConfigError(f"[extract.mcap]: camera_ids {list(cfg.camera_ids)} must be distinct CameraName ids "
                           f"{sorted(CAMERA_NAMES)}")  # fmt: skip
-    if not cfg.points_topic or not cfg.base_frame or not cfg.world_frame:
-        raise ConfigError("[extract.mcap]: points_topic, base_frame and world_frame must be set")
-    for name in ("max_cloud_offset_s", "max_camera_offset_s", "max_pose_gap_s"):
+    if not cfg.base_frame or not cfg.world_frame:
+        raise ConfigError("[extract.mcap]: base_frame and world_frame must be set")
+    if len(set(cfg.points_topics)) != len(cfg.points_topics) or any(not t for t in cfg.points_topics):
+        raise ConfigError(f"[extract.mcap]: points_topics {list(cfg.points_topics)} must be distinct topic names")
+    for name in ("max_cloud_offset_s", "max_camera_offset_s", "max_pose_gap_s", "ground_estimate_s"):
         if not getattr(cfg, name) > 0:
             raise ConfigError(f"[extract.mcap]: {name} must be > 0, got {getattr(cfg, name)}")
+    if cfg.base_height_m is not None and not (math.isfinite(cfg.base_height_m) and abs(cfg.base_height_m) < 10.0):
+        raise ConfigError(f"[extract.mcap]: base_height_m must be a height in metres (|h| < 10), got "
+                          f"{cfg.base_height_m}")  # fmt: skip
+    if len(cfg.readout_s) not in (0, n) or len(cfg.readout_directions) not in (0, n):
+        raise ConfigError(f"[extract.mcap]: {n} camera_ids but {len(cfg.readout_s)} readout_s and "
+                          f"{len(cfg.readout_directions)} readout_directions (none, or one per camera)")  # fmt: skip
+    for topic, value in zip(cfg.image_topics, cfg.readout_s, strict=False):
+        if not (math.isfinite(value) and 0.0 <= value < 1.0):
+            raise ConfigError(f"[extract.mcap]: readout_s of {topic} must be in [0, 1) seconds, got {value}")
+    for topic, value in zip(cfg.image_topics, cfg.readout_directions, strict=False):
+        if value not in READOUT_DIRECTIONS:
+            raise ConfigError(f"[extract.mcap]: readout_directions of {topic}: {value!r} is not one of "
+                              f"{', '.join(READOUT_DIRECTIONS)}")  # fmt: skip
 
 
 def _topic_kinds(cfg: McapConfig) -> dict[str, str]:
     kinds: dict[str, str] = {}
     wanted = [(t, IMAGE) for t in cfg.image_topics] + [(t, CALIBRATION) for t in cfg.camera_info_topics]
-    wanted += [(cfg.points_topic, CLOUD)] + ([(cfg.pose_topic, POSE)] if cfg.pose_topic else [])
+    wanted += [(t, CLOUD) for t in cfg.points_topics] + ([(cfg.pose_topic, POSE)] if cfg.pose_topic else [])
     wanted += [(t, TRANSFORM) for t in (*cfg.tf_topics, *cfg.tf_static_topics)]
     for topic, kind in wanted:
         if kinds.get(topic, kind) != kind:
             raise ConfigError(f"[extract.mcap]: topic {topic} is configured both as {kinds[topic]} and as {kind}")
         kinds[topic] = kind
     return kinds
+
+
+def _is_cloud_schema(schema: Any, channel: Any) -> bool:
+    """Whether a channel carries point clouds this source reads (``PointCloud2`` or ``foxglove.PointCloud``)."""
+    name = getattr(schema, "name", "") if schema is not None else ""
+    if channel.message_encoding == "cdr":
+        return short_name(name) in ROS2_SCHEMAS[CLOUD]
+    return channel.message_encoding == "protobuf" and name in FOXGLOVE_SCHEMAS[CLOUD]
+
+
+def _same_calibration(a: CalibrationMsg, b: CalibrationMsg) -> bool:
+    same = (a.width_px, a.height_px, a.distortion_model, frame_name(a.frame_id)) == (
+        b.width_px, b.height_px, b.distortion_model, frame_name(b.frame_id))  # fmt: skip
+    same = same and np.allclose(a.K, b.K, rtol=1e-9, atol=1e-9) and len(a.D) == len(b.D)
+    return bool(same and np.allclose(a.D, b.D, rtol=1e-9, atol=1e-12))
+
+
+def _rotation_rate(world_from_a: np.ndarray, world_from_b: np.ndarray, dt_s: float) -> np.ndarray:
+    """(3,) angular velocity (rad/s) in the body axes carrying rotation ``a`` to ``b`` over ``dt_s`` seconds:
+    the rotation vector of ``a_from_b = R_aᵀ R_b`` divided by ``dt_s``."""
+    q = quaternion_from_rotation(world_from_a.T @ world_from_b)  # (x, y, z, w)
+    if q[3] < 0.0:
+        q = -q
+    s = float(np.linalg.norm(q[:3]))
+    angle = 2.0 * math.atan2(s, float(q[3]))
+    axis = q[:3] / s if s > 0.0 else np.zeros(3)
+    return axis * angle / dt_s
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -256,9 +316,16 @@ class McapSegment:
         self._decoders: Decoders | None = None
         self._loaded = False
         self._cache: dict[str, Any] = {}
-        self._ground_checked = False
-        self.vehicle_from_base = make_transform(np.eye(3), (0.0, 0.0, float(config.base_height_m)))
-        self.base_from_vehicle = invert_rigid(self.vehicle_from_base)
+        self._warned: set[str] = set()
+
+    @property
+    def vehicle_from_base(self) -> np.ndarray:
+        """(4, 4) translation by ``(0, 0, base height)``: the given ``base_height_m`` or the LiDAR estimate."""
+        return make_transform(np.eye(3), (0.0, 0.0, self.base_height()["base_height_m"]))
+
+    @property
+    def base_from_vehicle(self) -> np.ndarray:
+        return invert_rigid(self.vehicle_from_base)
 
     def __repr__(self) -> str:
         return f"McapSegment({self.split!r}, {self.name!r}, recording={str(self.recording)!r})"
@@ -295,8 +362,104 @@ class McapSegment:
         try:
             with open(self.recording, "rb") as fh:
                 yield make_reader(fh)
-        except (McapError, EOFError, ValueError, OSError) as exc:
+        except (McapError, EOFError, ValueError, OSError, struct.error) as exc:
             raise self.error(f"cannot read the MCAP file ({type(exc).__name__}: {exc})") from exc
+
+    def _complete_file(self) -> bool:
+        """Whether the recording ends with the MCAP magic (a recorder killed before its footer leaves none)."""
+
+        def build() -> bool:
+            try:
+                with open(self.recording, "rb") as fh:
+                    fh.seek(0, os.SEEK_END)
+                    size = fh.tell()
+                    fh.seek(max(0, size - len(_MCAP_MAGIC)))
+                    return size >= 2 * len(_MCAP_MAGIC) and fh.read() == _MCAP_MAGIC
+            except OSError as exc:
+                raise self.error(f"cannot read the MCAP file ({type(exc).__name__}: {exc})") from exc
+
+        return self._cached("complete", build)
+
+    def _messages(self, topics: Sequence[str] | None, start_ns: int | None = None,
+                  end_ns: int | None = None) -> Iterator[tuple[Any, Any, Any]]:  # fmt: skip
+        """``(schema, channel, message)`` of ``topics`` (None: every topic) logged in ``[start_ns, end_ns)``.
+
+        A complete file is read through its index in log-time order. A file without its footer (a recorder killed
+        while writing) is read from the start as far as its records are whole, in the order they were written
+        (the same order on every pass); the first pass warns with what was lost.
+        """
+        if self._complete_file():
+            with self._reader() as reader:
+                yield from reader.iter_messages(topics=topics, starting_at=start_ns, ending_before=end_ns,
+                                                log_time_order=True)  # fmt: skip
+            return
+        from mcap.records import Channel, Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        wanted = None if topics is None else set(topics)
+        schemas: dict[int, Any] = {}
+        channels: dict[int, Any] = {}
+        count, whole_end = 0, 0
+        try:
+            fh = open(self.recording, "rb")
+        except OSError as exc:
+            raise self.error(f"cannot read the MCAP file ({type(exc).__name__}: {exc})") from exc
+        with fh:
+            size = os.fstat(fh.fileno()).st_size
+            records = StreamReader(fh).records
+            while True:
+                try:
+                    rec = next(records)
+                except StopIteration:
+                    break
+                except Exception as exc:  # noqa: BLE001 - the torn last record: struct, EOF or decompression errors
+                    if whole_end == 0:
+                        raise self.error(f"cannot read the MCAP file, no whole record in it ({type(exc).__name__}: "
+                                         f"{exc})") from exc  # fmt: skip
+                    break
+                whole_end = fh.tell()
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    channel = channels.get(rec.channel_id)
+                    if channel is None:
+                        continue
+                    count += 1
+                    if wanted is not None and channel.topic not in wanted:
+                        continue
+                    if (start_ns is not None and rec.log_time < start_ns) or (end_ns is not None and
+                                                                              rec.log_time >= end_ns):  # fmt: skip
+                        continue
+                    yield schemas.get(channel.schema_id), channel, rec
+        if "truncated" not in self._warned:
+            self._warned.add("truncated")
+            lost = size - whole_end
+            self.warn(f"the MCAP file has no footer (a recorder stopped while writing): read {count} messages as far "
+                      f"as its records are whole; the last {lost} bytes ({100.0 * lost / max(size, 1):.2f} % of the "
+                      f"file: a torn record and the index) are lost")  # fmt: skip
+            self._cache.setdefault("notes", {})["truncated"] = {"messages_read": count, "bytes_lost": lost,
+                                                                "bytes": size}  # fmt: skip
+
+    def warn(self, text: str) -> None:
+        """A warning on stderr naming the recording, also kept for ``dataset.json`` (:meth:`notes`)."""
+        line = f"rp2build: warning: {self.name} ({self.recording}): {text}"
+        print(line, file=sys.stderr, flush=True)
+        self._cache.setdefault("notes", {}).setdefault("warnings", []).append(text)
+
+    def notes(self) -> dict[str, Any]:
+        """What this source found out about the recording, for ``dataset.json``: the base height and how it was
+        found, the point cloud topics, calibration changes, a missing footer, warnings."""
+        self.base_height()
+        self._load()
+        notes = dict(self._cache.get("notes", {}))
+        notes["point_cloud_topics"] = list(self._cloud_topics)
+        notes["calibration_changes"] = {str(cam): len(self._calib_versions(topic)) - 1 for cam, topic
+                                        in zip(self.config.camera_ids, self.config.camera_info_topics, strict=True)
+                                        if topic in self._calibs}  # fmt: skip
+        notes.update(self.base_height())
+        return dict(sorted(notes.items()))
 
     def _decoder(self, kind: str, topic: str, schema: Any, channel: Any, log_ns: int) -> Any:
         if self._decoders is None:
@@ -324,58 +487,107 @@ class McapSegment:
         if self._loaded:
             return
         cfg = self.config
-        kinds = self._kinds
+        kinds = dict(self._kinds)
+        auto_clouds = not cfg.points_topics
         statics = set(cfg.tf_static_topics)
         images: dict[str, list[_Entry]] = {t: [] for t in cfg.image_topics}
         first_image: dict[str, ImageMsg] = {}
-        calibs: dict[str, CalibrationMsg] = {}
-        clouds: list[_Entry] = []
+        calibs: dict[str, list[CalibrationMsg]] = {}
+        clouds: dict[str, list[_Entry]] = {t: [] for t in cfg.points_topics}
         poses: list[PoseMsg] = []
         tree = TransformTree(int(round(cfg.max_pose_gap_s * 1e9)))
         counts: Counter[str] = Counter()
         occurrence: Counter[tuple[str, int]] = Counter()
         span = [math.inf, -math.inf]
-        with self._reader() as reader:
-            summary = reader.get_summary()
+        if self._complete_file():
+            with self._reader() as reader:
+                summary = reader.get_summary()
             present = None if summary is None else {c.topic for c in summary.channels.values()}
             if present is not None:
                 self._check_topics(present, summary)
-            for schema, channel, message in reader.iter_messages(topics=sorted(kinds), log_time_order=True):
-                topic, log_ns = channel.topic, int(message.log_time)
-                kind = kinds[topic]
-                span = [min(span[0], log_ns), max(span[1], log_ns)]
-                counts[topic] += 1
-                occ = occurrence[(topic, log_ns)]
-                occurrence[(topic, log_ns)] += 1
-                rec = self._decode(kind, topic, schema, channel, message)
-                if kind == IMAGE:
-                    images[topic].append(_Entry(self._stamp(rec.stamp_ns, log_ns), topic, log_ns, occ, rec.frame_id))
-                    first_image.setdefault(topic, rec)
-                elif kind == CLOUD:
-                    clouds.append(_Entry(self._stamp(rec.stamp_ns, log_ns), topic, log_ns, occ, rec.frame_id))
-                elif kind == CALIBRATION:
-                    self._check_calibration(topic, calibs.setdefault(topic, rec), rec, log_ns)
-                elif kind == POSE:
-                    poses.append(PoseMsg(self._stamp(rec.stamp_ns, log_ns), rec.frame_id, rec.child_frame_id,
-                                         rec.frame_from_body))  # fmt: skip
-                else:
-                    for edge in rec:
-                        tree.add(edge, static=topic in statics, topic=topic,
-                                 stamp_ns=self._stamp(edge.stamp_ns, log_ns))  # fmt: skip
+        for schema, channel, message in self._messages(None if auto_clouds else sorted(kinds)):
+            topic, log_ns = channel.topic, int(message.log_time)
+            kind = kinds.get(topic)
+            if kind is None:
+                if not auto_clouds or not _is_cloud_schema(schema, channel):
+                    continue
+                kind = kinds[topic] = CLOUD
+                clouds[topic] = []
+            span = [min(span[0], log_ns), max(span[1], log_ns)]
+            counts[topic] += 1
+            occ = occurrence[(topic, log_ns)]
+            occurrence[(topic, log_ns)] += 1
+            rec = self._decode(kind, topic, schema, channel, message)
+            if kind == IMAGE:
+                images[topic].append(_Entry(self._stamp(rec.stamp_ns, log_ns), topic, log_ns, occ, rec.frame_id))
+                first_image.setdefault(topic, rec)
+            elif kind == CLOUD:
+                clouds[topic].append(_Entry(self._stamp(rec.stamp_ns, log_ns), topic, log_ns, occ, rec.frame_id))
+            elif kind == CALIBRATION:
+                versions = calibs.setdefault(topic, [])
+                stamped = CalibrationMsg(self._stamp(rec.stamp_ns, log_ns), rec.frame_id, rec.width_px, rec.height_px,
+                                         rec.distortion_model, rec.D, rec.K)  # fmt: skip
+                if not versions or not _same_calibration(versions[-1], stamped):
+                    versions.append(stamped)
+            elif kind == POSE:
+                poses.append(PoseMsg(self._stamp(rec.stamp_ns, log_ns), rec.frame_id, rec.child_frame_id,
+                                     rec.frame_from_body))  # fmt: skip
+            else:
+                for edge in rec:
+                    tree.add(edge, static=topic in statics, topic=topic,
+                             stamp_ns=self._stamp(edge.stamp_ns, log_ns))  # fmt: skip
         tree.finish()
+        self._kinds = kinds
         self._span_ns = (int(span[0]), int(span[1])) if counts else (0, 0)
-        for topic in [*cfg.image_topics, cfg.points_topic, *([cfg.pose_topic] if cfg.pose_topic else [])]:
+        for topic in [*cfg.image_topics, *cfg.points_topics, *([cfg.pose_topic] if cfg.pose_topic else [])]:
             if counts[topic] == 0:
                 raise self.error(f"topic {topic}: no message in the recording ({self._span_text()}; "
                                  f"configured as the {kinds[topic]} topic)")  # fmt: skip
-        for entries in (*images.values(), clouds):
+        for entries in (*images.values(), *clouds.values()):
             entries.sort(key=lambda e: (e.stamp_ns, e.log_ns, e.occurrence))
-        frames = {e.frame_id for e in clouds}
-        if len(frames) > 1:
-            raise self.error(f"topic {cfg.points_topic}: clouds in several frames {sorted(frames)}")
+        for topic, entries in clouds.items():
+            frames = {frame_name(e.frame_id) for e in entries}
+            if len(frames) > 1:
+                raise self.error(f"topic {topic}: clouds in several frames {sorted(frames)}")
+        for versions in calibs.values():
+            versions.sort(key=lambda c: c.stamp_ns)
         self._images, self._first_image, self._calibs = images, first_image, calibs
-        self._clouds, self._poses, self._tree = clouds, poses, tree
+        self._poses, self._tree = poses, tree
+        self._all_clouds = clouds
         self._loaded = True
+        self._cloud_topics = self._choose_cloud_topics(clouds, auto_clouds)
+        self._clouds = {t: clouds[t] for t in self._cloud_topics}
+
+    def _choose_cloud_topics(self, clouds: dict[str, list[_Entry]], auto: bool) -> list[str]:
+        """The point cloud topics read, the main LiDAR first. Configured: as listed. Automatic: every cloud
+        topic whose frame has a static transform to the base frame, the densest first (then by name)."""
+        if not auto:
+            return list(self.config.points_topics)
+        base = frame_name(self.config.base_frame)
+        usable, dropped = [], []
+        for topic in sorted(clouds):
+            frame = frame_name(clouds[topic][0].frame_id) if clouds[topic] else ""
+            try:
+                if not frame:
+                    raise TransformLookupError("the cloud names no frame")
+                self._tree.static_transform(base, frame)
+                usable.append(topic)
+            except TransformLookupError as exc:
+                dropped.append(f"{topic} ({exc})")
+        if not usable:
+            found = ", ".join(sorted(clouds)) or "none"
+            why = "; " + "; ".join(dropped) if dropped else ""
+            raise self.error(f"no point cloud topic with a transform to {base} (sensor_msgs/msg/PointCloud2 or "
+                             f"foxglove.PointCloud topics found: {found}{why})")  # fmt: skip
+        if dropped:
+            self.warn(f"point cloud topics without a transform to {base} are not read: {'; '.join(dropped)}")
+        if len(usable) == 1:
+            return usable
+        sizes = {}
+        for topic in usable:
+            ((_, cloud),) = self._fetch([clouds[topic][0]])
+            sizes[topic] = int(self._valid_mask(cloud).sum())
+        return sorted(usable, key=lambda t: (-sizes[t], t))
 
     def _span_text(self) -> str:
         a, b = getattr(self, "_span_ns", (0, 0))
@@ -386,7 +598,7 @@ class McapSegment:
         stats = getattr(summary, "statistics", None)
         if stats is not None and stats.message_end_time:
             self._span_ns = (int(stats.message_start_time), int(stats.message_end_time))
-        required = [*cfg.image_topics, cfg.points_topic, *([cfg.pose_topic] if cfg.pose_topic else [])]
+        required = [*cfg.image_topics, *cfg.points_topics, *([cfg.pose_topic] if cfg.pose_topic else [])]
         for topic in required:
             if topic not in present:
                 raise self.error(
@@ -394,16 +606,10 @@ class McapSegment:
                     f"its topics: {', '.join(sorted(present)) or 'none'}"
                 )
 
-    def _check_calibration(self, topic: str, first: CalibrationMsg, rec: CalibrationMsg, log_ns: int) -> None:
-        if rec is first:
-            return
-        same = (rec.width_px, rec.height_px, rec.distortion_model, frame_name(rec.frame_id)) == (
-            first.width_px, first.height_px, first.distortion_model, frame_name(first.frame_id))  # fmt: skip
-        same = same and np.allclose(rec.K, first.K, rtol=1e-9, atol=1e-9) and len(rec.D) == len(first.D)
-        same = same and np.allclose(rec.D, first.D, rtol=1e-9, atol=1e-12)
-        if not same:
-            raise self.error(f"topic {topic} at {_t(log_ns)}: the calibration changes during the recording "
-                             f"(K {rec.K.ravel().tolist()} vs {first.K.ravel().tolist()}); not supported")  # fmt: skip
+    def _calib_versions(self, topic: str) -> list[CalibrationMsg]:
+        """The distinct successive calibrations of a camera_info topic, by stamp (one unless it changes)."""
+        self._load()
+        return self._calibs.get(topic, [])
 
     # --- calibrations -----------------------------------------------------------------------------------
 
@@ -425,32 +631,53 @@ class McapSegment:
         return cals[camera]
 
     def _read_camera_calibrations(self) -> dict[int, CameraCalibration]:
-        self._load()
-        cfg = self.config
-        out = {}
-        for cam, image_topic, info_topic in zip(cfg.camera_ids, cfg.image_topics, cfg.camera_info_topics,
-                                                strict=True):  # fmt: skip
-            out[cam] = self._camera_calibration(cam, image_topic, info_topic)
-        return dict(sorted(out.items()))
+        return {cam: versions[0][1] for cam, versions in self._calibration_versions().items()}
 
-    def _camera_calibration(self, cam: int, image_topic: str, info_topic: str) -> CameraCalibration:
+    def camera_calibration_versions(self, camera: int) -> list[tuple[int, CameraCalibration]]:
+        """``(from_us, calibration)`` of each calibration a camera's images use, in time order: the first from
+        the start, each later one (a new ``CameraInfo``) from its stamp (microseconds, floor) on."""
+        self.camera_calibration(camera)
+        return list(self._calibration_versions()[camera])
+
+    def camera_calibration_at(self, camera: int, stamp_us: int) -> CameraCalibration:
+        """The calibration in force at a stamp (the latest one stamped at or before it; the first before that)."""
+        versions = self.camera_calibration_versions(camera)
+        starts = [t for t, _ in versions]
+        return versions[max(0, int(np.searchsorted(starts, int(stamp_us), side="right")) - 1)][1]
+
+    def _calibration_versions(self) -> dict[int, list[tuple[int, CameraCalibration]]]:
+        def build() -> dict[int, list[tuple[int, CameraCalibration]]]:
+            self._load()
+            cfg = self.config
+            out = {}
+            for i, (cam, image_topic, info_topic) in enumerate(zip(cfg.camera_ids, cfg.image_topics,
+                                                                   cfg.camera_info_topics, strict=True)):  # fmt: skip
+                first = self._images[image_topic][0]
+                versions = self._calibs.get(info_topic)
+                if not versions:
+                    raise self.error(
+                        f"camera {_cam(cam)}: the images on {image_topic} (first at {_t(first.stamp_ns)}) have no "
+                        f"calibration: no message on {info_topic}"
+                    )
+                cals = [self._camera_calibration(cam, i, image_topic, info_topic, v) for v in versions]
+                out[cam] = [(0 if k == 0 else v.stamp_ns // 1000, c) for k, (v, c) in enumerate(zip(versions, cals,
+                                                                                                 strict=True))]
+            return dict(sorted(out.items()))
+
+        return self._cached("calibration_versions", build)
+
+    def _camera_calibration(self, cam: int, index: int, image_topic: str, info_topic: str,
+                            cal: CalibrationMsg) -> CameraCalibration:  # fmt: skip
         cfg = self.config
         first = self._images[image_topic][0]
-        cal = self._calibs.get(info_topic)
-        where = f"camera {_cam(cam)}"
-        if cal is None:
-            raise self.error(
-                f"{where}: the images on {image_topic} (first at {_t(first.stamp_ns)}) have no calibration: "
-                f"no message on {info_topic}"
-            )
-        where = f"{where}, {info_topic} at {_t(cal.stamp_ns)}"
+        where = f"camera {_cam(cam)}, {info_topic} at {_t(cal.stamp_ns)}"
         try:
             K = as_camera_matrix("K", cal.K)
         except ShapeError as exc:
             raise self.error(f"{where}: uncalibrated or invalid K ({exc})") from exc
         if cal.width_px <= 0 or cal.height_px <= 0:
             raise self.error(f"{where}: image size {cal.width_px} x {cal.height_px}")
-        distortion = self._distortion(cal, where)
+        distortion, model = self._distortion(cal, where)
         frame, image_frame = frame_name(cal.frame_id), frame_name(first.frame_id)
         if not frame:
             frame = image_frame
@@ -473,7 +700,12 @@ class McapSegment:
         vehicle_from_cam = vehicle_from_frame
         if cfg.camera_frames == "optical":
             vehicle_from_cam = vehicle_from_frame @ OPTICAL_FROM_CAM
-        self._check_image_size(image_topic, cal, where)
+        if cal is self._calibs[info_topic][0]:
+            self._check_image_size(image_topic, cal, where)
+        readout = cfg.readout_s[index] if cfg.readout_s else 0.0
+        direction = GLOBAL_SHUTTER
+        if readout > 0.0:
+            direction = READOUT_DIRECTIONS[cfg.readout_directions[index] if cfg.readout_directions else "left_to_right"]
         return CameraCalibration(
             camera=cam,
             f_u_px=float(K[0, 0]),
@@ -484,23 +716,36 @@ class McapSegment:
             vehicle_from_cam=vehicle_from_cam,
             width_px=int(cal.width_px),
             height_px=int(cal.height_px),
-            rolling_shutter_direction=GLOBAL_SHUTTER,
+            rolling_shutter_direction=direction,
+            distortion_model=model,
         )
 
-    def _distortion(self, cal: CalibrationMsg, where: str) -> np.ndarray:
-        model = cal.distortion_model.strip().lower()
+    def _distortion(self, cal: CalibrationMsg, where: str) -> tuple[np.ndarray, str]:
+        """The coefficients and model (:mod:`rp2build.geometry.camera`) of a calibration message.
+
+        ``plumb_bob`` / ``radtan``: 5; ``rational_polynomial``: 8 (with k4 = k5 = k6 = 0 it is plumb_bob);
+        ``equidistant`` (also ``fisheye``, ``kannala_brandt``): OpenCV's fisheye, 4. Shorter lists are padded
+        with zeros; non-zero coefficients beyond the model's are an error.
+        """
+        name = cal.distortion_model.strip().lower()
         d = np.array(cal.D, dtype=np.float64)
-        if model in ("", "none") and not np.any(d):
-            return np.zeros(5)
-        if model not in ("plumb_bob", "rational_polynomial", "radtan"):
+        if name in ("", "none") and not np.any(d):
+            return np.zeros(5), PLUMB_BOB
+        model = _MODEL_NAMES.get(name)
+        if model is None:
             raise self.error(f"{where}: distortion model {cal.distortion_model!r} is not supported "
-                             "(plumb_bob, or rational_polynomial with k4 = k5 = k6 = 0)")  # fmt: skip
-        if d.size > 5 and np.any(np.abs(d[5:]) > 1e-12):
-            raise self.error(f"{where}: {cal.distortion_model} coefficients k4..k6 = {d[5:].tolist()} are not "
-                             "supported (only [k1, k2, p1, p2, k3])")  # fmt: skip
-        out = np.zeros(5)
-        out[: min(5, d.size)] = d[:5]
-        return out
+                             f"(one of {', '.join(sorted(_MODEL_NAMES))})")  # fmt: skip
+        n = DISTORTION_MODELS[model]
+        if not np.all(np.isfinite(d)):
+            raise self.error(f"{where}: non-finite distortion coefficients {d.tolist()}")
+        if d.size > n and np.any(np.abs(d[n:]) > 1e-12):
+            raise self.error(f"{where}: {cal.distortion_model} has {d.size} coefficients, the model reads {n} "
+                             f"(the extra ones {d[n:].tolist()} are not zero)")  # fmt: skip
+        out = np.zeros(n)
+        out[: min(n, d.size)] = d[:n]
+        if model == RATIONAL_POLYNOMIAL and not np.any(out[5:]):
+            return out[:5].copy(), PLUMB_BOB  # the same lens, in the plumb_bob model
+        return out, model
 
     def _check_camera_axes(self, vehicle_from_frame: np.ndarray, frame: str, where: str) -> None:
         """REP 103: an optical frame has y down and z (the optical axis) roughly horizontal; a body frame z up."""
@@ -544,17 +789,21 @@ class McapSegment:
         cals = self.lidar_calibrations()
         if laser not in cals:
             raise self.error(f"no calibration for laser {LASER_NAMES.get(laser, 'UNKNOWN')} ({laser}): the MCAP "
-                             f"source reads one point cloud topic ({self.config.points_topic}) as TOP (1)")  # fmt: skip
+                             f"source reads its point cloud topics ({', '.join(self._cloud_topics)}) merged as TOP "
+                             f"(1)")  # fmt: skip
         return cals[laser]
 
-    def _cloud_frame(self) -> str:
+    def _main_topic(self) -> str:
         self._load()
-        return frame_name(self._clouds[0].frame_id)
+        return self._cloud_topics[0]
 
-    def _base_from_cloud_frame(self) -> np.ndarray:
+    def _base_from_cloud_frame(self, topic: str | None = None) -> np.ndarray:
+        """(4, 4) static ``base_from_<cloud frame>`` of a point cloud topic (default: the main LiDAR's)."""
+        topic = topic or self._main_topic()
+
         def build() -> np.ndarray:
-            frame = self._cloud_frame()
-            first = self._clouds[0]
+            first = self._clouds[topic][0]
+            frame = frame_name(first.frame_id)
             if not frame:
                 raise self.error(f"topic {first.topic} at {_t(first.stamp_ns)}: the cloud names no frame")
             try:
@@ -562,11 +811,11 @@ class McapSegment:
             except TransformLookupError as exc:
                 raise self.error(f"topic {first.topic} at {_t(first.stamp_ns)}: cloud frame {frame}: {exc}") from exc
 
-        return self._cached("base_from_cloud", build)
+        return self._cached(f"base_from_cloud/{topic}", build)
 
     def _read_lidar_calibrations(self) -> dict[int, LidarCalibration]:
         vehicle_from_lidar = self.vehicle_from_base @ self._base_from_cloud_frame()
-        first = self._clouds[0]
+        first = self._clouds[self._main_topic()][0]
         ((_, cloud),) = self._fetch([first])
         pts, _ = self._cloud_points(cloud, first)
         fields = cloud.fields
@@ -658,7 +907,8 @@ class McapSegment:
         per_camera: dict[int, dict[int, _Entry]] = {cfg.camera_ids[0]: dict(zip(frames, ref, strict=True))}
         for cam, topic in zip(cfg.camera_ids[1:], cfg.image_topics[1:], strict=True):
             per_camera[cam] = self._nearest(frames, stamps_ns, self._images[topic], cfg.max_camera_offset_s)
-        clouds = self._nearest(frames, stamps_ns, self._clouds, cfg.max_cloud_offset_s)
+        clouds = {topic: self._nearest(frames, stamps_ns, entries, cfg.max_cloud_offset_s)
+                  for topic, entries in self._clouds.items()}  # fmt: skip
         return {
             "timestamps": frames,
             "stamps_ns": dict(zip(frames, stamps_ns.tolist(), strict=True)),
@@ -692,7 +942,8 @@ class McapSegment:
         return {t: p.copy() for t, p in self._frames()["poses"].items()}
 
     def _camera_table(self, camera: int) -> dict[int, tuple[_Entry, np.ndarray | None, np.ndarray | None]]:
-        """``timestamp_us -> (image entry, world_from_vehicle at its stamp or None, velocity (3,) or None)``."""
+        """``timestamp_us -> (image entry, world_from_vehicle at its stamp or None, velocity (3,) or None,
+        angular velocity (3,) in vehicle axes or None)``."""
 
         def build() -> dict[int, tuple[_Entry, np.ndarray | None, np.ndarray | None]]:
             self.camera_calibration(camera)
@@ -706,13 +957,16 @@ class McapSegment:
             before, ok_b = self._vehicle_poses_at(stamps - h)
             out = {}
             for i, (t, e) in enumerate(entries.items()):
-                vel = None
+                vel = ang = None
                 if ok_a[i] and ok_b[i]:
                     vel = (after[i, :3, 3] - before[i, :3, 3]) / (2 * h * 1e-9)
+                    ang = _rotation_rate(before[i, :3, :3], after[i, :3, :3], 2 * h * 1e-9)
                 elif ok[i] and (ok_a[i] or ok_b[i]):
                     other, sign = (after[i], 1.0) if ok_a[i] else (before[i], -1.0)
                     vel = sign * (other[:3, 3] - poses[i, :3, 3]) / (h * 1e-9)
-                out[t] = (e, poses[i].copy() if ok[i] else None, vel)
+                    a, b = (poses[i], other) if sign > 0 else (other, poses[i])
+                    ang = _rotation_rate(a[:3, :3], b[:3, :3], h * 1e-9)
+                out[t] = (e, poses[i].copy() if ok[i] else None, vel, ang)
             return out
 
         return self._cached(f"camera/{camera}", build)
@@ -720,11 +974,11 @@ class McapSegment:
     def camera_poses(self, camera: int) -> dict[int, tuple[np.ndarray, float]]:
         """``timestamp_us -> ((4, 4) world_from_vehicle at the camera's image stamp, that stamp in seconds)``;
         frames where the camera has no image or the image no pose are absent."""
-        return {t: (p, e.stamp_ns / 1e9) for t, (e, p, _) in self._camera_table(camera).items() if p is not None}
+        return {t: (p, e.stamp_ns / 1e9) for t, (e, p, *_) in self._camera_table(camera).items() if p is not None}
 
     def camera_velocities(self, camera: int) -> dict[int, np.ndarray]:
         """``timestamp_us -> (3,) float64`` ego velocity (m/s, ``world``) at the camera's image stamp."""
-        return {t: v for t, (_, _, v) in self._camera_table(camera).items() if v is not None}
+        return {t: v for t, (_, _, v, _) in self._camera_table(camera).items() if v is not None}
 
     def lidar_timestamps(self, laser: int) -> list[int]:
         """Frames with a cloud (nearest within ``max_cloud_offset_s``) stamped inside the poses, and a pose."""
@@ -732,7 +986,8 @@ class McapSegment:
             return []
         frames = self._frames()
         a, b = self._track().span_ns
-        return sorted(t for t, e in frames["clouds"].items() if frames["ok"][t] and a <= e.stamp_ns <= b)
+        main = frames["clouds"][self._main_topic()]
+        return sorted(t for t, e in main.items() if frames["ok"][t] and a <= e.stamp_ns <= b)
 
     def stats(self) -> dict[int, FrameStats]:
         """No ``stats`` in a recording: {}."""
@@ -786,7 +1041,7 @@ class McapSegment:
 
         Args:
             cameras: CameraName ids whose images (and poses) each frame carries.
-            lasers: LaserName ids; only TOP (1), the point cloud topic.
+            lasers: LaserName ids; only TOP (1): the point cloud topics merged.
             timestamps: only these frames; other messages are not decoded.
             with_images: when false, each ``CameraImage`` has ``jpeg=b""`` and no image is read.
             with_lidar: when false, ``Frame.lidar`` is None and no cloud is read.
@@ -794,7 +1049,7 @@ class McapSegment:
         Raises:
             InputError (when called, before the first frame): an unknown timestamp, an unmapped camera or laser,
             a frame without an image of a wanted camera, without a pose, or (with LiDAR) without a cloud; and while
-            iterating: messages that do not decode, a cloud without x, y, z, a road far from z = 0 (first frame).
+            iterating: messages that do not decode, a cloud without x, y, z.
         """
         cams = tuple(dict.fromkeys(int(c) for c in cameras))
         lids = tuple(dict.fromkeys(int(s) for s in lasers)) if with_lidar else ()
@@ -802,7 +1057,7 @@ class McapSegment:
         return self._iterate(plan, cams, bool(lids), with_images)
 
     def _plan(self, cams: tuple[int, ...], lasers: tuple[int, ...], timestamps: Iterable[int] | None,
-              with_images: bool) -> list[tuple[int, dict[int, _Entry], _Entry | None]]:  # fmt: skip
+              with_images: bool) -> list[tuple[int, dict[int, _Entry], list[_Entry]]]:  # fmt: skip
         frames = self._frames()
         want = list(frames["timestamps"])
         if timestamps is not None:
@@ -816,7 +1071,8 @@ class McapSegment:
         for laser in lasers:
             self.lidar_calibration(laser)
         if lasers:
-            self._base_from_cloud_frame()
+            for topic in self._cloud_topics:
+                self._base_from_cloud_frame(topic)
         plan = []
         for t in want:
             if not frames["ok"][t]:
@@ -830,32 +1086,33 @@ class McapSegment:
                     raise self.error(f"frame {t} ({_t(frames['stamps_ns'][t])}): {why} on {topic} within "
                                      f"{self.config.max_camera_offset_s} s for camera {_cam(cam)}")  # fmt: skip
                 images[cam] = row[0]
-            cloud = None
+            cloud: list[_Entry] = []
             if lasers:
-                cloud = frames["clouds"].get(t)
-                if cloud is None:
-                    cfg = self.config
+                main = self._main_topic()
+                if frames["clouds"][main].get(t) is None:
                     raise self.error(f"frame {t} ({_t(frames['stamps_ns'][t])}): no point cloud on "
-                                     f"{cfg.points_topic} within {cfg.max_cloud_offset_s} s")  # fmt: skip
+                                     f"{main} within {self.config.max_cloud_offset_s} s")  # fmt: skip
+                # The main LiDAR's cloud, and each other topic's nearest one within the offset (if any).
+                cloud = [frames["clouds"][topic][t] for topic in self._cloud_topics if t in frames["clouds"][topic]]
             plan.append((t, images if with_images else {}, cloud))
         return plan
 
-    def _iterate(self, plan: list[tuple[int, dict[int, _Entry], _Entry | None]], cams: tuple[int, ...],
+    def _iterate(self, plan: list[tuple[int, dict[int, _Entry], list[_Entry]]], cams: tuple[int, ...],
                  with_lidar: bool, with_images: bool) -> Iterator[Frame]:  # fmt: skip
         frames = self._frames()
         tables = {cam: self._camera_table(cam) for cam in cams}
+        cfg = self.config
+        readout_of = {cam: (cfg.readout_s[cfg.camera_ids.index(cam)] if cfg.readout_s else 0.0) for cam in cams}
         needed: Counter[tuple[str, int, int]] = Counter()
         for _, images, cloud in plan:
-            for e in images.values():
+            for e in (*images.values(), *cloud):
                 needed[e.key] += 1
-            if cloud is not None:
-                needed[cloud.key] += 1
         stream = self._stream(list(needed))
         buffer: dict[tuple[str, int, int], Any] = {}
         queue = deque(plan)
         while queue:
             t, images, cloud = queue.popleft()
-            keys = [e.key for e in images.values()] + ([cloud.key] if cloud is not None else [])
+            keys = [e.key for e in images.values()] + [e.key for e in cloud]
             for key in keys:
                 while key not in buffer:
                     try:
@@ -866,17 +1123,21 @@ class McapSegment:
             world_from_vehicle = frames["poses"][t]
             cam_images = {}
             for cam in cams:
-                entry, pose, vel = tables[cam][t]
+                entry, pose, vel, ang = tables[cam][t]
                 data = buffer[entry.key].data if with_images else b""
                 stamp_s = entry.stamp_ns / 1e9
+                # Rolling shutter (pipeline file): the stamp is when the first row or column is read; no exposure
+                # time is known, so shutter = 0 and readout_done = trigger + readout. Global: readout 0.
+                readout = readout_of[cam]
                 cam_images[cam] = CameraImage(
                     camera=cam, jpeg=data, world_from_vehicle=pose.copy(), pose_timestamp_s=stamp_s,
-                    linear_velocity_mps=np.zeros(3) if vel is None else vel.copy(), angular_velocity_radps=np.zeros(3),
-                    shutter_s=0.0, trigger_time_s=stamp_s, readout_done_time_s=stamp_s,
+                    linear_velocity_mps=np.zeros(3) if vel is None else vel.copy(),
+                    angular_velocity_radps=np.zeros(3) if ang is None else ang.copy(),
+                    shutter_s=0.0, trigger_time_s=stamp_s, readout_done_time_s=stamp_s + readout,
                 )  # fmt: skip
             lidar = None
-            if with_lidar and cloud is not None:
-                lidar = self._lidar_points(buffer[cloud.key], cloud, world_from_vehicle, t)
+            if with_lidar and cloud:
+                lidar = self._lidar_points([(buffer[e.key], e) for e in cloud], world_from_vehicle)
             for key in keys:
                 needed[key] -= 1
                 if needed[key] == 0:
@@ -916,42 +1177,111 @@ class McapSegment:
                 times = np.round(raw.astype(np.float64) * 1e9).astype(np.int64)
         return pts, times
 
-    def _lidar_points(self, cloud: CloudMsg, entry: _Entry, world_from_vehicle: np.ndarray, t: int) -> LidarPoints:
-        pts, times = self._cloud_points(cloud, entry)
-        base_from_cloud = self._base_from_cloud_frame()
+    def _lidar_points(self, clouds: list[tuple[CloudMsg, _Entry]], world_from_vehicle: np.ndarray) -> LidarPoints:
+        """The clouds of one frame (the main LiDAR's first) in its ``vehicle`` frame, each point carried through
+        ``world`` with the pose at its own time, merged; ``laser`` is 1 for the main topic, 2, 3 ... for the
+        others in :attr:`_cloud_topics` order."""
         vehicle_from_world = invert_rigid(world_from_vehicle)
-        uniq, inverse = np.unique(times, return_inverse=True)
-        world_from_base, ok = self._track().at(uniq)
-        rel = np.einsum("ij,njk,kl->nil", vehicle_from_world, np.nan_to_num(world_from_base), base_from_cloud)
-        keep = ok[inverse]
-        idx = inverse[keep]
-        p = pts[keep]
-        out = np.einsum("nij,nj->ni", rel[idx, :3, :3], p) + rel[idx, :3, 3]
-        if not self._ground_checked and out.shape[0]:
-            self._check_ground(out, entry)
+        parts, tags = [], []
+        for cloud, entry in clouds:
+            pts, times = self._cloud_points(cloud, entry)
+            base_from_cloud = self._base_from_cloud_frame(entry.topic)
+            uniq, inverse = np.unique(times, return_inverse=True)
+            world_from_base, ok = self._track().at(uniq)
+            rel = np.einsum("ij,njk,kl->nil", vehicle_from_world, np.nan_to_num(world_from_base), base_from_cloud)
+            keep = ok[inverse]
+            idx = inverse[keep]
+            p = pts[keep]
+            parts.append(np.einsum("nij,nj->ni", rel[idx, :3, :3], p) + rel[idx, :3, 3])
+            tags.append(np.full(p.shape[0], min(self._cloud_topics.index(entry.topic) + 1, 127), np.int8))
+        out = np.concatenate(parts) if parts else np.zeros((0, 3))
         n = out.shape[0]
-        return LidarPoints(points_vehicle=out, laser=np.full(n, TOP, np.int8), return_index=np.ones(n, np.int8),
-                           labels=None)  # fmt: skip
+        laser = np.concatenate(tags) if tags else np.zeros(0, np.int8)
+        return LidarPoints(points_vehicle=out, laser=laser, return_index=np.ones(n, np.int8), labels=None)
 
-    def _check_ground(self, points_vehicle: np.ndarray, entry: _Entry) -> None:
-        """The road ahead must lie near ``z = 0`` of ``vehicle`` (REP 103 base frame moved to the ground)."""
-        self._ground_checked = True
-        limit = self.config.max_ground_offset_m
-        if limit <= 0:
-            return
+    # --- the base frame's height above the road -----------------------------------------------------------
+
+    def base_height(self) -> dict[str, Any]:
+        """The base frame's height above the road and how it was found.
+
+        Returns:
+            ``base_height_m`` (the height used), ``base_height_method`` (``given``: the pipeline file's
+            ``base_height_m``; ``lidar_ground``: estimated), and the estimate's figures when there is one:
+            ``lidar_ground_height_m``, ``lidar_ground_spread_m`` (median absolute deviation over the clouds),
+            ``lidar_ground_clouds``, ``lidar_ground_points``.
+
+        Raises:
+            InputError: no height given and too few ground points in the first clouds to estimate one.
+        """
+        return dict(self._cached("base_height", self._find_base_height))
+
+    def _find_base_height(self) -> dict[str, Any]:
+        cfg = self.config
+        given = cfg.base_height_m
+        estimate = self._estimate_ground()
+        out: dict[str, Any] = {}
+        if estimate is not None:
+            out = {f"lidar_ground_{k}": v for k, v in estimate.items()}
+        if given is not None:
+            out.update(base_height_m=float(given), base_height_method="given")
+            if estimate is not None and abs(estimate["height_m"] - given) > cfg.max_ground_offset_m:
+                self.warn(f"the given base_height_m = {given:.3f} m of {cfg.base_frame} disagrees with the LiDAR "
+                          f"ground, which lies {estimate['height_m']:.3f} m below it (by "
+                          f"{abs(estimate['height_m'] - given):.3f} m, more than max_ground_offset_m = "
+                          f"{cfg.max_ground_offset_m} m); the given value is used")  # fmt: skip
+            return out
+        if estimate is None:
+            main = self._main_topic()
+            raise self.error(f"topic {main}: cannot estimate the height of {cfg.base_frame} above the road: fewer "
+                             f"than {_GROUND_MIN_POINTS} ground points under and ahead of the vehicle in the clouds "
+                             f"of the first {cfg.ground_estimate_s} s; set base_height_m")  # fmt: skip
+        out.update(base_height_m=float(estimate["height_m"]), base_height_method="lidar_ground")
+        return out
+
+    def _estimate_ground(self) -> dict[str, Any] | None:
+        """The road's depth below the base frame's origin, from the main LiDAR's clouds of the first
+        ``ground_estimate_s`` seconds (at most :data:`_GROUND_MAX_CLOUDS`, evenly spaced), or None.
+
+        Per cloud, in the base frame (static extrinsic; no pose needed, so a car standing still is no different):
+        the points in the box under and ahead of the car, the most populated height bin as a first guess, then a
+        plane ``z = a + b x + c y`` fitted to the points near it, three times with a band shrinking to three
+        median absolute deviations (outliers: cars, curbs, vegetation); the road lies ``-a`` below the origin
+        (the plane's height under it, whatever the car's pitch and roll). The median over the clouds is the
+        estimate.
+        """
+        self._load()
+        main = self._main_topic()
+        entries = self._clouds[main]
+        first = entries[0].stamp_ns
+        early = [e for e in entries if e.stamp_ns <= first + self.config.ground_estimate_s * 1e9]
+        pick = np.unique(np.round(np.linspace(0, len(early) - 1, min(len(early), _GROUND_MAX_CLOUDS))).astype(int))
+        base_from_cloud = self._base_from_cloud_frame(main)
+        heights, points = [], 0
         x0, x1, half = _GROUND_BOX
-        p = points_vehicle
-        box = (p[:, 0] > x0) & (p[:, 0] < x1) & (np.abs(p[:, 1]) < half) & (np.abs(p[:, 2]) < 2.0)
-        z = p[box, 2]
-        if z.size < _GROUND_MIN_POINTS:
-            return
-        hist, edges = np.histogram(z, bins=np.arange(-2.0, 2.0 + _GROUND_BIN_M, _GROUND_BIN_M))
-        ground = float(0.5 * (edges[hist.argmax()] + edges[hist.argmax() + 1]))
-        if abs(ground) > limit:
-            cfg = self.config
-            raise self.error(
-                f"topic {entry.topic} at {_t(entry.stamp_ns)}: the road ahead lies at z = {ground:+.2f} m in the "
-                f"vehicle frame ({cfg.base_frame} moved down by base_height_m = {cfg.base_height_m}); the vehicle "
-                f"origin must be on the ground: set base_height_m to about {cfg.base_height_m - ground:.2f} or "
-                f"base_frame to a frame on the ground (REP 105 base_footprint)"
-            )
+        for entry, cloud in self._fetch([early[i] for i in pick]):
+            pts, _ = self._cloud_points(cloud, entry)
+            p = pts @ base_from_cloud[:3, :3].T + base_from_cloud[:3, 3]
+            p = p[(p[:, 0] > x0) & (p[:, 0] < x1) & (np.abs(p[:, 1]) < half) & (np.abs(p[:, 2]) < 5.0)]
+            if p.shape[0] < _GROUND_MIN_POINTS:
+                continue
+            hist, edges = np.histogram(p[:, 2], bins=np.arange(-5.0, 5.0 + _GROUND_BIN_M, _GROUND_BIN_M))
+            centre = 0.5 * (edges[hist.argmax()] + edges[hist.argmax() + 1])
+            band, coef, inliers = _GROUND_BAND_M, np.array([centre, 0.0, 0.0]), np.zeros(0)
+            for _ in range(3):
+                pred = coef[0] + coef[1] * p[:, 0] + coef[2] * p[:, 1]
+                inliers = np.flatnonzero(np.abs(p[:, 2] - pred) < band)
+                if inliers.size < _GROUND_MIN_POINTS:
+                    break
+                q = p[inliers]
+                coef = np.linalg.lstsq(np.column_stack([np.ones(q.shape[0]), q[:, 0], q[:, 1]]), q[:, 2], rcond=None)[0]
+                res = q[:, 2] - (coef[0] + coef[1] * q[:, 0] + coef[2] * q[:, 1])
+                band = max(_GROUND_MIN_BAND_M, 3.0 * 1.4826 * float(np.median(np.abs(res))))
+            if inliers.size >= _GROUND_MIN_POINTS:
+                heights.append(-float(coef[0]))
+                points += int(inliers.size)
+        if not heights:
+            return None
+        h = np.array(heights)
+        med = float(np.median(h))
+        return {"height_m": round(med, 6), "spread_m": round(float(np.median(np.abs(h - med))), 6),
+                "clouds": len(heights), "points": points}  # fmt: skip
