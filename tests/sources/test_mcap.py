@@ -277,7 +277,7 @@ def test_an_unknown_schema_names_topic_time_and_schema(drive, family, tmp_path):
 
 @pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
 def test_a_missing_topic_is_named(drive, family):
-    text = error_of(drive[family], family, points_topic="/velodyne_points")
+    text = error_of(drive[family], family, points_topics=("/velodyne_points",))
     assert "topic /velodyne_points (the point cloud topic) is not in the recording (recording from t=" in text
     assert "/lidar/top/points" in text  # the topics it has
 
@@ -296,9 +296,12 @@ def test_a_missing_transform_names_both_frames_and_the_time(drive, tmp_path):
         encode = serialize_dynamic(schema.name, schema.data.decode())[schema.name]
         return schema, channel, encode(msg)
 
-    text = error_of(rewrite(drive[ROS2], tmp_path / "x.mcap", change), ROS2)
+    path = rewrite(drive[ROS2], tmp_path / "x.mcap", change)
+    text = error_of(path, ROS2, points_topics=("/lidar/top/points",))  # a configured topic: its transform is needed
     assert "topic /lidar/top/points at t=1" in text and "cloud frame lidar_top" in text
     assert "no static transform base_footprint <- lidar_top (they are not connected" in text
+    text = error_of(path, ROS2)  # found topics: only those with a transform are read, and here none has one
+    assert "no point cloud topic with a transform to base_footprint" in text and "lidar_top" in text
 
 
 @pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
@@ -314,10 +317,26 @@ def test_frame_conventions_are_checked(drive):
     text = error_of(drive[FOXGLOVE], FOXGLOVE, camera_frames="body")
     assert "camera frame camera_front_optical_frame is not a body frame (REP 103" in text
     assert "looks like an optical frame" in text
-    # base_link is 0.33 m above the road in the ROS 2 recording: the ground check catches a missing height.
-    text = error_of(drive[ROS2], ROS2, base_frame="base_link")
-    assert re.search(r"the road ahead lies at z = -0\.[23]\d m .*base_height_m to about 0\.[23]\d", text), text
-    assert "topic /lidar/top/points at t=1" in text
+
+
+
+def test_the_base_height_is_estimated_and_a_wrong_given_one_is_a_warning(drive, capsys):
+    # base_link is 0.33 m above the road in the ROS 2 recording, on it in the Foxglove one.
+    for family, truth in ((ROS2, ROS2_BASE_HEIGHT_M), (FOXGLOVE, 0.0)):
+        seg = mcap_segment(drive[family], family, base_frame="base_link", base_height_m=None)
+        found = seg.base_height()
+        assert found["base_height_method"] == "lidar_ground" and found["lidar_ground_clouds"] == 6
+        assert abs(found["base_height_m"] - truth) < 0.003, found  # measured: 0.05 mm (ROS 2), 0.24 mm (Foxglove)
+        given = mcap_segment(drive[family], family, base_frame="base_link", base_height_m=truth)
+        assert np.allclose(seg.camera_calibration(1).vehicle_from_cam, given.camera_calibration(1).vehicle_from_cam,
+                           atol=0.003)  # fmt: skip
+    assert capsys.readouterr().err == ""
+    wrong = mcap_segment(drive[ROS2], ROS2, base_frame="base_link", base_height_m=0.0)
+    assert wrong.base_height()["base_height_m"] == 0.0 and wrong.base_height()["base_height_method"] == "given"
+    err = capsys.readouterr().err
+    assert re.search(r"warning: .*the given base_height_m = 0\.000 m of base_link disagrees with the LiDAR ground, "
+                     r"which lies 0\.33\d m below it", err), err  # fmt: skip
+    assert "disagrees" in wrong.notes()["warnings"][0]
 
 
 def test_a_bad_recording_fails_its_segment_in_extract(drive, tmp_path):
@@ -327,7 +346,7 @@ def test_a_bad_recording_fails_its_segment_in_extract(drive, tmp_path):
     out = tmp_path / "out"
     assert extract.run(ExtractConfig(input=str(tmp_path / "in"), out=str(out), mcap=mcap_config(FOXGLOVE))) == 1
     failed = (out / "extract" / "_failed" / "training__bad.json").read_text()
-    assert "camera_front_optical_frame" in failed and "base_link" in failed
+    assert "lidar_top" in failed and "base_link" in failed
 
 
 def test_synth_mcap_is_deterministic_and_skips_complete_segments(tmp_path):

@@ -102,6 +102,7 @@ def mcap_config(family: str, cameras: Sequence[int] = (1,), **overrides: Any) ->
         "image_topics": tuple(image_topic(c) for c in cams),
         "camera_info_topics": tuple(camera_info_topic(c) for c in cams),
         "camera_ids": cams,
+        "base_height_m": 0.0,  # given: both base frames below are on the ground (unset: estimated)
     }
     if family == ROS2:
         values["base_frame"] = BASE_FOOTPRINT
