@@ -69,6 +69,12 @@ class SynthConfig:
         metadata={"help": "waymo: Waymo v2 Parquet; mcap-foxglove / mcap-ros2: MCAP recordings (ROOT/<split>/"
                           "<segment>.mcap); mcap: both families (ROOT/foxglove/..., ROOT/ros2/...)"},
     )  # fmt: skip
+    lens: Literal["plumb_bob", "rational_polynomial", "equidistant"] = field(
+        default="plumb_bob", metadata={"help": "MCAP formats: every camera's lens model (equidistant: OpenCV fisheye)"}
+    )
+    corner_lidars: int = field(
+        default=0, metadata={"help": "MCAP formats: extra 16-beam LiDAR topics at the front bumper corners (0-2)"}
+    )
     overwrite: bool = field(default=False, metadata={"help": "rewrite segments that are already complete"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 

@@ -16,6 +16,14 @@ as a car's recording would be, so that a build from the MCAP and one from the Wa
   ``foxglove.FrameTransforms``): ``odom <- base_link`` at 100 Hz;
 - ``/tf_static`` (one ``TFMessage`` / one ``foxglove.FrameTransform`` per edge): the sensor extrinsics.
 
+Options for the cases real robots have (:func:`write_segment_mcap`; ``rp2build synth --lens``, ``--corner-lidars``):
+
+- ``lens``: every camera ``rational_polynomial`` (:data:`LENSES`: 8 coefficients, k4..k6 non-zero) or
+  ``equidistant`` (OpenCV fisheye; Foxglove's name ``kannala_brandt``) instead of ``plumb_bob``; the raw image is
+  rendered through that lens with this module's own inversion of the model (no reader or geometry code);
+- ``corner_lidars`` (0-2): 16-beam LiDARs at the front bumper corners (``/lidar/front_left/points``,
+  ``/lidar/front_right/points``, frames ``lidar_front_left`` ...), pitched down at the road, fired like TOP.
+
 Frames (REP 103 / 105): ``odom`` is the drive's ``local`` frame (ENU, z up; ``world_from_local`` of the truth
 takes it to the Waymo ``world``). Foxglove: ``base_link`` is the Waymo ``vehicle`` frame (on the ground) and the
 optical frames hang off it directly. ROS 2: ``base_link`` is ``ROS2_BASE_HEIGHT_M`` above the ground (axle height),
@@ -31,6 +39,7 @@ complete; byte-identical for the same spec (no wall-clock time anywhere).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import time
 from collections.abc import Sequence
@@ -40,14 +49,18 @@ from typing import Any
 import numpy as np
 
 from rp2build.config import McapConfig
-from rp2build.geometry.frames import CAM_FROM_OPTICAL, make_transform
+from rp2build.geometry.camera import Intrinsics
+from rp2build.geometry.frames import CAM_FROM_OPTICAL, make_transform, rotation_from_rpy
 from rp2build.geometry.quaternion import quaternion_from_rotation
 from rp2build.io.atomic import atomic_path
 from rp2build.sources.mcap.ros2_msgs import full_name, message_definition
 from rp2build.sources.records import CAMERA_NAMES
 from rp2build.sources.synthetic.config import SegmentSpec
-from rp2build.sources.synthetic.drive import Drive, SynthFrame
-from rp2build.sources.synthetic.trajectory import FRAME_PERIOD_US
+from rp2build.sources.synthetic.drive import Drive
+from rp2build.sources.synthetic.lidar import LidarSweep, sweep
+from rp2build.sources.synthetic.render import CameraRenderer
+from rp2build.sources.synthetic.sensors import LidarRig
+from rp2build.sources.synthetic.trajectory import FRAME_PERIOD_US, SWEEP_S
 from rp2build.sources.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
 
 FOXGLOVE, ROS2 = "foxglove", "ros2"
@@ -66,6 +79,19 @@ IMAGE_LATENCY_NS, CLOUD_LATENCY_NS, POSE_LATENCY_NS = 20_000_000, 110_000_000, 2
 POINT_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "ring"],
                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2"],
                         "offsets": [0, 4, 8, 12, 16, 20], "itemsize": 24})  # fmt: skip
+#: Lenses a synthetic camera can have: distortion_model name and coefficients (OpenCV order).
+LENSES: dict[str, tuple[float, ...]] = {
+    "plumb_bob": (),  # the rig's own (the Waymo-like model)
+    "rational_polynomial": (0.30, -0.03, 0.0009, -0.0007, 0.004, 0.52, 0.03, 0.001),
+    "equidistant": (0.05, -0.01, 0.002, -0.0003),
+}
+#: Corner LiDARs: name, position (m, vehicle frame), roll / pitch / yaw (rad); 16 beams from -28 to +4 degrees,
+#: 900 columns a sweep.
+CORNER_LIDARS: tuple[tuple[str, tuple[float, float, float], tuple[float, float, float]], ...] = (
+    ("front_left", (3.70, 0.85, 0.55), (0.0, 0.0, np.deg2rad(45.0))),
+    ("front_right", (3.70, -0.85, 0.55), (0.0, 0.0, np.deg2rad(-45.0))),
+)
+CORNER_BEAMS, CORNER_COLUMNS, CORNER_INCLINATION_RAD = 16, 900, (np.deg2rad(-28.0), np.deg2rad(4.0))
 
 
 def camera_slug(camera: int) -> str:
@@ -119,18 +145,107 @@ def _pose_parts(mat: np.ndarray) -> tuple[list[float], list[float]]:
     return [float(v) for v in mat[:3, 3]], [float(v) for v in q]
 
 
-def _cloud_bytes(drive: Drive, frame: SynthFrame) -> tuple[bytes, int]:
-    scan = frame.lidar
+def _cloud_bytes(rig: LidarRig, scan: LidarSweep) -> tuple[bytes, int]:
     rng = scan.range_image[..., 0]
     valid = rng > 0
     rows, cols = np.nonzero(valid)
-    pts = drive.lidar.directions_lidar[rows, cols] * rng[rows, cols, None].astype(np.float64)
+    pts = rig.directions_lidar[rows, cols] * rng[rows, cols, None].astype(np.float64)
     out = np.zeros(rows.size, dtype=POINT_DTYPE)
     out["x"], out["y"], out["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     out["intensity"] = scan.range_image[rows, cols, 1]
-    out["t"] = np.round(drive.lidar.column_offsets_s[cols] * 1e9).astype(np.uint32)
+    out["t"] = np.round(rig.column_offsets_s[cols] * 1e9).astype(np.uint32)
     out["ring"] = rows.astype(np.uint16)
     return out.tobytes(), int(rows.size)
+
+
+def corner_lidar(index: int) -> tuple[str, LidarRig]:
+    """``(name, rig)`` of corner LiDAR ``index`` (:data:`CORNER_LIDARS`): beams evenly spaced in inclination
+    (row 0 the highest), columns turning clockwise from the sensor's x axis, fired over one sweep like TOP."""
+    name, position, (roll, pitch, yaw) = CORNER_LIDARS[index]
+    lo, hi = CORNER_INCLINATION_RAD
+    incl = np.linspace(hi, lo, CORNER_BEAMS)
+    azimuth = -2.0 * np.pi * (np.arange(CORNER_COLUMNS) + 0.5) / CORNER_COLUMNS
+    ci = np.cos(incl)[:, None]
+    dirs = np.stack([ci * np.cos(azimuth)[None], ci * np.sin(azimuth)[None],
+                     np.broadcast_to(np.sin(incl)[:, None], (CORNER_BEAMS, CORNER_COLUMNS))], axis=-1)  # fmt: skip
+    offsets = (np.arange(CORNER_COLUMNS, dtype=np.float64) + 0.5) / CORNER_COLUMNS * SWEEP_S
+    ext = make_transform(rotation_from_rpy(roll, pitch, yaw), position)
+    return name, LidarRig(ext, float(lo), float(hi), CORNER_BEAMS, CORNER_COLUMNS, dirs, offsets, 40.0)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Lenses: the raw image of a rational_polynomial or equidistant camera, by this module's own model inversion
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _lens_forward(xy: np.ndarray, model: str, d: np.ndarray) -> np.ndarray:
+    """Distorted normalised coordinates (N, 2) of undistorted ones (OpenCV's models, written out here)."""
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    if model == "equidistant":
+        r = np.sqrt(r2)
+        th = np.arctan(r)
+        thd = th * (1 + d[0] * th**2 + d[1] * th**4 + d[2] * th**6 + d[3] * th**8)
+        s = np.divide(thd, r, out=np.ones_like(r), where=r > 1e-12)
+        return xy * s[:, None]
+    radial = (1 + d[0] * r2 + d[1] * r2**2 + d[4] * r2**3) / (1 + d[5] * r2 + d[6] * r2**2 + d[7] * r2**3)
+    return np.column_stack([x * radial + 2 * d[2] * x * y + d[3] * (r2 + 2 * x * x),
+                            y * radial + d[2] * (r2 + 2 * y * y) + 2 * d[3] * x * y])  # fmt: skip
+
+
+def lens_rays(K: np.ndarray, width: int, height: int, model: str, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rays ``(x, y, 1)`` (optical, (H, W, 3)) of every raw pixel centre of a lens, and where they converged.
+
+    Equidistant: ``θ`` from ``θ_d`` by bisection on ``[0, π/2)``, then ``r = tan θ``. Rational: Gauss-Newton
+    on the forward model with a finite-difference Jacobian, from the distorted point.
+    """
+    vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+    yd = (vv.ravel() - K[1, 2]) / K[1, 1]
+    xd = (uu.ravel() - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    target = np.column_stack([xd, yd])
+    if model == "equidistant":
+        thd = np.hypot(xd, yd)
+        lo, hi = np.zeros_like(thd), np.full_like(thd, 0.5 * np.pi - 1e-9)
+        for _ in range(64):
+            mid = 0.5 * (lo + hi)
+            f = mid * (1 + d[0] * mid**2 + d[1] * mid**4 + d[2] * mid**6 + d[3] * mid**8)
+            lo, hi = np.where(f < thd, mid, lo), np.where(f < thd, hi, mid)
+        th = 0.5 * (lo + hi)
+        s = np.divide(np.tan(th), thd, out=np.ones_like(thd), where=thd > 1e-12)
+        xy = target * s[:, None]
+    else:
+        xy = target.copy()
+        eps = 1e-7
+        for _ in range(30):
+            f = _lens_forward(xy, model, d) - target
+            jx = (_lens_forward(xy + [eps, 0.0], model, d) - _lens_forward(xy - [eps, 0.0], model, d)) / (2 * eps)
+            jy = (_lens_forward(xy + [0.0, eps], model, d) - _lens_forward(xy - [0.0, eps], model, d)) / (2 * eps)
+            det = jx[:, 0] * jy[:, 1] - jy[:, 0] * jx[:, 1]
+            xy = xy - np.column_stack([jy[:, 1] * f[:, 0] - jy[:, 0] * f[:, 1],
+                                       jx[:, 0] * f[:, 1] - jx[:, 1] * f[:, 0]]) / det[:, None]  # fmt: skip
+    ok = np.max(np.abs(_lens_forward(xy, model, d) - target), axis=1) < 1e-10
+    rays = np.column_stack([xy, np.ones(xy.shape[0])]).reshape(height, width, 3)
+    return rays, ok.reshape(height, width)
+
+
+def use_lens(drive: Drive, lens: str) -> None:
+    """Give every camera of ``drive`` the lens ``lens`` (same ``K``): its rig (for the truth and the
+    calibration messages) and its renderer's rays."""
+    if lens == "plumb_bob":
+        return
+    d = np.array(LENSES[lens], np.float64)
+    for cam, rig in sorted(drive.rigs.items()):
+        K = rig.intrinsics.K
+        intr = Intrinsics(K=K, width_px=rig.width_px, height_px=rig.height_px, distortion=d, model=lens)
+        new = dataclasses.replace(rig, distortion=d, intrinsics=intr)
+        pinhole = dataclasses.replace(rig, intrinsics=Intrinsics(K=K, width_px=rig.width_px, height_px=rig.height_px))
+        renderer = CameraRenderer(pinhole, drive.world, drive.caster, drive._noise, drive.lighting)
+        rays, ok = lens_rays(K, rig.width_px, rig.height_px, lens, d)
+        renderer.rig = new
+        renderer.valid_ray = ok
+        renderer.rays_cam = rays @ CAM_FROM_OPTICAL[:3, :3].T
+        drive.rigs[cam] = new
+        drive._renderers[cam] = renderer
 
 
 class _Family:
@@ -182,8 +297,10 @@ class _Family:
                                              format="jpeg"), log)  # fmt: skip
 
     def calibration(self, topic: str, stamp_ns: int, frame: str, K: np.ndarray, D: np.ndarray, width: int,
-                    height: int) -> None:  # fmt: skip
+                    height: int, model: str = "plumb_bob") -> None:  # fmt: skip
         log = stamp_ns + IMAGE_LATENCY_NS
+        if self.family == FOXGLOVE and model == "equidistant":
+            model = "kannala_brandt"  # Foxglove's name of OpenCV's fisheye model
         k = [float(v) for v in K.reshape(9)]
         p = [float(v) for v in np.hstack([K, np.zeros((3, 1))]).reshape(12)]
         r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
@@ -191,13 +308,13 @@ class _Family:
         if self.family == ROS2:
             self._ros(topic, "sensor_msgs/CameraInfo", {
                 "header": self._header(stamp_ns, frame), "height": height, "width": width,
-                "distortion_model": "plumb_bob", "d": d, "k": k, "r": r, "p": p,
+                "distortion_model": model, "d": d, "k": k, "r": r, "p": p,
             }, log)  # fmt: skip
         else:
             from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 
             self._fox(topic, CameraCalibration(timestamp=self._timestamp(stamp_ns), frame_id=frame, width=width,
-                                               height=height, distortion_model="plumb_bob", D=d, K=k, R=r, P=p),
+                                               height=height, distortion_model=model, D=d, K=k, R=r, P=p),
                       log)  # fmt: skip
 
     def cloud(self, topic: str, stamp_ns: int, frame: str, data: bytes, count: int) -> None:
@@ -285,7 +402,8 @@ class _Family:
             self._fox(topic, FrameTransforms(transforms=msgs), log)
 
 
-def _static_edges(drive: Drive, family: str) -> list[tuple[str, str, np.ndarray]]:
+def _static_edges(drive: Drive, family: str, corners: Sequence[tuple[str, LidarRig]] = ()
+                  ) -> list[tuple[str, str, np.ndarray]]:  # fmt: skip
     """``(parent, child, parent_from_child)`` of the sensor extrinsics in a family's frame layout."""
     height = ROS2_BASE_HEIGHT_M if family == ROS2 else 0.0
     base_from_vehicle = make_transform(np.eye(3), (0.0, 0.0, -height))
@@ -301,14 +419,19 @@ def _static_edges(drive: Drive, family: str) -> list[tuple[str, str, np.ndarray]
         else:
             edges.append((BASE_LINK, optical_frame(cam), base_from_cam @ CAM_FROM_OPTICAL))
     edges.append((BASE_LINK, LIDAR_FRAME, base_from_vehicle @ drive.lidar.vehicle_from_lidar))
+    for name, rig in corners:
+        edges.append((BASE_LINK, f"lidar_{name}", base_from_vehicle @ rig.vehicle_from_lidar))
     return edges
 
 
-def write_recordings(drive: Drive, paths: dict[str, Path], *, progress: bool = True) -> None:
-    """Render the drive once and write one recording per family (``paths``: family -> file)."""
+def write_recordings(drive: Drive, paths: dict[str, Path], *, progress: bool = True, lens: str = "plumb_bob",
+                     corner_lidars: int = 0) -> None:  # fmt: skip
+    """Render the drive once and write one recording per family (``paths``: family -> file); ``lens`` and
+    ``corner_lidars`` as in the module docstring (``lens`` must already be applied: :func:`use_lens`)."""
     from tqdm import tqdm
 
     spec = drive.spec
+    corners = [corner_lidar(k) for k in range(corner_lidars)]
     with contextlib.ExitStack() as stack:
         writers = {}
         for family, path in paths.items():
@@ -323,7 +446,7 @@ def write_recordings(drive: Drive, paths: dict[str, Path], *, progress: bool = T
         velocity = drive.ego.linear_velocity(taus)
         angular = drive.ego.angular_velocity(taus)
         for family, w in writers.items():
-            w.transforms(TF_STATIC_TOPIC, int(t_start_ns), _static_edges(drive, family), static=True)
+            w.transforms(TF_STATIC_TOPIC, int(t_start_ns), _static_edges(drive, family, corners), static=True)
         odom_next = 0
         bar = tqdm(total=spec.frames, desc=f"synth mcap {spec.split}/{spec.name[:12]}", unit="frame",
                    disable=None if progress else True)  # fmt: skip
@@ -335,14 +458,23 @@ def write_recordings(drive: Drive, paths: dict[str, Path], *, progress: bool = T
                     _write_pose(writers, int(stamps[odom_next]), local_from_vehicle[odom_next],
                                 velocity[odom_next], angular[odom_next])  # fmt: skip
                     odom_next += 1
-                cloud, count = _cloud_bytes(drive, frame)
+                cloud, count = _cloud_bytes(drive.lidar, frame.lidar)
+                extra = []
+                movers = tuple(d.mover for d in drive.world.dynamic)
+                for k, (name, rig) in enumerate(corners):
+                    scan = sweep(drive.caster, rig, drive.ego, drive.world_from_local, movers,
+                                 drive.tau_s(frame.timestamp_us), np.random.default_rng([spec.seed, 9, i, k]),
+                                 spec.lidar_noise_m)  # fmt: skip
+                    extra.append((f"/lidar/{name}/points", f"lidar_{name}", *_cloud_bytes(rig, scan)))
                 for w in writers.values():
                     w.cloud(POINTS_TOPIC, frame.timestamp_us * 1000, LIDAR_FRAME, cloud, count)
+                    for topic, lidar_frame, data, n in extra:
+                        w.cloud(topic, frame.timestamp_us * 1000, lidar_frame, data, n)
                     for cam, c in sorted(frame.cameras.items()):
                         rig = drive.rigs[cam]
                         stamp_ns = drive.camera_time_us(i, cam) * 1000
                         w.calibration(camera_info_topic(cam), stamp_ns, optical_frame(cam), rig.intrinsics.K,
-                                      rig.distortion, rig.width_px, rig.height_px)  # fmt: skip
+                                      rig.distortion, rig.width_px, rig.height_px, lens)  # fmt: skip
                         w.image(image_topic(cam), stamp_ns, optical_frame(cam), c.jpeg)
                 bar.update(1)
         finally:
@@ -374,15 +506,32 @@ def _complete(path: Path, root: Path, spec: SegmentSpec, params: dict) -> bool:
 
 
 def write_segment_mcap(spec: SegmentSpec, root: str | Path, families: Sequence[str] = FAMILIES, *,
-                       overwrite: bool = False, progress: bool = True) -> Any:  # fmt: skip
+                       overwrite: bool = False, progress: bool = True, lens: str = "plumb_bob",
+                       corner_lidars: int = 0) -> Any:  # fmt: skip
     """Generate one segment and write its recordings (one per family) and truth; returns a ``SyntheticSegment``
-    whose ``paths`` map ``mcap-<family>`` to the files."""
+    whose ``paths`` map ``mcap-<family>`` to the files.
+
+    The truth json gains ``mcap``: the lens, each family's ``base_link`` height above the road and the corner
+    LiDARs' extrinsics (``vehicle_from_lidar``, row-major 16 values).
+    """
+    from rp2build.errors import ConfigError
     from rp2build.sources.synthetic.generate import SyntheticSegment
 
+    if lens not in LENSES:
+        raise ConfigError(f"synth: lens must be one of {list(LENSES)}, got {lens!r}")
+    if not 0 <= corner_lidars <= len(CORNER_LIDARS):
+        raise ConfigError(f"synth: corner_lidars must be in [0, {len(CORNER_LIDARS)}], got {corner_lidars}")
     start = time.perf_counter()
     fams = tuple(dict.fromkeys(families))
     drive = Drive(spec)
+    use_lens(drive, lens)
     params = build_truth_params(drive)
+    params["mcap"] = {
+        "lens": lens,
+        "base_link_height_m": {FOXGLOVE: 0.0, ROS2: ROS2_BASE_HEIGHT_M},
+        "corner_lidars": {name: [float(v) for v in rig.vehicle_from_lidar.reshape(16)]
+                          for name, rig in (corner_lidar(k) for k in range(corner_lidars))},
+    }  # fmt: skip
     roots = {f: family_root(root, f, fams) for f in fams}
     paths = {f: recording_path(roots[f], spec.split, spec.name) for f in fams}
     npz, js = truth_paths(roots[fams[0]], spec.split, spec.name)
@@ -394,7 +543,7 @@ def write_segment_mcap(spec: SegmentSpec, root: str | Path, families: Sequence[s
     for f in todo:
         truth_paths(roots[f], spec.split, spec.name)[1].unlink(missing_ok=True)
         paths[f].parent.mkdir(parents=True, exist_ok=True)
-    write_recordings(drive, todo, progress=progress)
+    write_recordings(drive, todo, progress=progress, lens=lens, corner_lidars=corner_lidars)
     arrays = build_truth_arrays(drive)
     for f in todo:
         write_truth(roots[f], spec.split, spec.name, arrays, params)
