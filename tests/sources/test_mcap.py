@@ -8,6 +8,8 @@ the Waymo frame timestamp) and their clouds are raw sweeps with per-point times.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import re
 import shutil
 from collections.abc import Callable
@@ -358,3 +360,130 @@ def test_synth_mcap_is_deterministic_and_skips_complete_segments(tmp_path):
     pa, pb = Path(a.paths["mcap-ros2"]), Path(b.paths["mcap-ros2"])
     assert pa == tmp_path / "a" / "training" / f"{a.segment}.mcap" and Path(a.truth_json).is_file()
     assert pa.read_bytes() == pb.read_bytes() and not a.skipped and again.skipped
+
+
+# --- no config: lenses, several LiDARs, base_link above the road, against the truth ------------------------------
+
+LENS_DRIVE = dict(frames=4, width=320, height=214, moving_cars=0, grade_percent=2.0, seed=11, progress=False,
+                  format="mcap-ros2")  # fmt: skip
+
+
+def mcap_truth_agreement(root: Path, out: Path) -> tuple[int, int, np.ndarray]:
+    """``(GT points off the truth depth by > max(10 cm, 2 %), GT points, |H p_s - p_t| of truth road points)``
+    of every sample of ``out`` (as ``tests/stages/samples_helpers.truth_agreement``; MCAP frames are the FRONT
+    image stamps, so a sample's frame is found by the truth's camera exposure time)."""
+    from rp2build.geometry.plane import plane_in_camera
+    from rp2build.sources.synthetic import load_truth, raycast_depth
+
+    bad_total = total = 0
+    errors = []
+    cols = ["camera", "timestamp_target_us", "timestamp_source_us", "intrinsics", "width", "height", "gt_u_px",
+            "gt_v_px", "gt_depth_m", "homography"]  # fmt: skip
+    for shard in sorted((out / "samples").glob("*/*.parquet")):
+        truth = load_truth(root, shard.parent.name, shard.stem)
+        for row in iter_sample_rows(shard, columns=cols):
+            cam = int(row["camera"])
+            exposure_us = [int(np.floor(t * 1e6 + 1e-3)) for t in truth.camera_pose_timestamp_s(cam)]
+            i = exposure_us.index(int(row["timestamp_target_us"]))
+            j = exposure_us.index(int(row["timestamp_source_us"]))
+            K = np.asarray(row["intrinsics"]).reshape(3, 3)
+            W, H = int(row["width"]), int(row["height"])
+            wfo_t, wfo_s = truth.world_from_optical(i, cam), truth.world_from_optical(j, cam)
+            depth = raycast_depth(truth, invert_rigid(wfo_t), K, W, H, time_s=truth.camera_pose_timestamp_s(cam)[i])
+            want = depth[np.rint(row["gt_v_px"]).astype(int), np.rint(row["gt_u_px"]).astype(int)]
+            bad = ~(np.abs(row["gt_depth_m"] - want) <= np.maximum(0.1, 0.02 * want))
+            bad_total += int(bad.sum())
+            total += bad.size
+            plane_s = plane_in_camera(truth.plane(j), invert_rigid(wfo_s))
+            vv, uu = np.mgrid[0:H:2, 0:W:2]
+            p_s = np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64)
+            rays = np.column_stack([p_s, np.ones(len(p_s))]) @ np.linalg.inv(K).T
+            den = rays @ plane_s.normal
+            hit = den > plane_s.height_m / 80.0
+            X_s = rays[hit] * (plane_s.height_m / den[hit])[:, None]
+            X_t = (X_s @ wfo_s[:3, :3].T + wfo_s[:3, 3] - wfo_t[:3, 3]) @ wfo_t[:3, :3]
+            p_t = X_t[:, :2] / X_t[:, 2:3] @ np.diag([K[0, 0], K[1, 1]]) + K[:2, 2]
+            seen = (X_t[:, 2] > 0) & (p_t[:, 0] > -0.5) & (p_t[:, 0] < W - 0.5) & (p_t[:, 1] > -0.5) & (
+                p_t[:, 1] < H - 0.5)  # fmt: skip
+            errors.append(np.linalg.norm(apply_homography(row["homography"].reshape(3, 3), p_s[hit][seen])
+                                         - p_t[seen], axis=1))  # fmt: skip
+    return bad_total, total, np.concatenate(errors)
+
+
+def image_offsets_px(spec, out: Path) -> np.ndarray:
+    """Local shifts (px) between each sample's stored target image and the same view rendered directly through
+    a pinhole camera with the stored K: (N, 2) over a grid of patches of every sample (phase correlation)."""
+    import cv2
+
+    from rp2build.geometry.camera import Intrinsics
+    from rp2build.sources.synthetic import Drive
+    from rp2build.sources.synthetic.render import CameraRenderer
+
+    drive = Drive(spec)
+    shifts = []
+    for shard in sorted((out / "samples").glob("*/*.parquet")):
+        for row in iter_sample_rows(shard, columns=["timestamp_target_us", "intrinsics", "width", "height",
+                                                    "image_target"]):  # fmt: skip
+            W, H = int(row["width"]), int(row["height"])
+            rig = dataclasses.replace(drive.rigs[1], intrinsics=Intrinsics(row["intrinsics"].reshape(3, 3), W, H))
+            i = next(k for k in range(spec.frames) if drive.camera_time_us(k, 1) == row["timestamp_target_us"])
+            tau = drive.tau_s(drive.camera_time_us(i, 1))
+            ref = CameraRenderer(rig, drive.world, drive.caster, drive._noise, drive.lighting).render(
+                drive.ego.local_from_body(tau)[0], None, np.random.default_rng(0))
+            got = cv2.imdecode(np.frombuffer(row["image_target"], np.uint8), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+            ref = cv2.cvtColor(ref, cv2.COLOR_BGR2GRAY).astype(np.float32)
+            win = cv2.createHanningWindow((64, 64), cv2.CV_32F)
+            for y in range(H // 2, H - 64, 32):  # the road and what stands on it (textured)
+                for x in range(0, W - 63, 32):
+                    (dx, dy), _ = cv2.phaseCorrelate(ref[y:y + 64, x:x + 64], got[y:y + 64, x:x + 64], win)
+                    shifts.append((dx, dy))
+    return np.array(shifts)
+
+
+@pytest.fixture(scope="module")
+def lens_builds(tmp_path_factory) -> dict[str, dict[str, Any]]:
+    from rp2build.sources.synthetic import resolve_segments
+
+    out = {}
+    for lens, corners in (("plumb_bob", 0), ("rational_polynomial", 2), ("equidistant", 1)):
+        root = tmp_path_factory.mktemp(f"lens_{lens}")
+        config = SynthConfig(out=str(root / "d"), lens=lens, corner_lidars=corners, **LENS_DRIVE)
+        (seg,) = run(config)
+        build = root / "o"
+        # No [extract.mcap] table: base_link (0.33 m above the road) and the point cloud topics are found.
+        assert extract.run(ExtractConfig(input=str(root / "d"), out=str(build), sampling=EVERY_PAIR)) == 0
+        assert fit_planes.run(FitPlanesConfig(out=str(build))) == 0
+        assert build_samples.run(BuildSamplesConfig(out=str(build), crop=CROP, resize=RESIZE)) == 0
+        out[lens] = {"root": root / "d", "out": build, "spec": resolve_segments(config)[0], "segment": seg.segment,
+                     "corners": corners}  # fmt: skip
+    return out
+
+
+def test_lenses_and_corner_lidars_build_with_defaults_and_agree_with_the_truth(lens_builds):
+    figures = {}
+    for lens, b in lens_builds.items():
+        marker = json.loads((b["out"] / "extract" / "training" / b["segment"] / "_DONE.json").read_text())
+        source = marker["source"]
+        assert source["base_height_method"] == "lidar_ground"
+        assert abs(source["base_height_m"] - ROS2_BASE_HEIGHT_M) < 0.01, source  # the done-when: within 1 cm
+        assert len(source["point_cloud_topics"]) == 1 + b["corners"]
+        assert source["point_cloud_topics"][0] == "/lidar/top/points"  # the densest is the main LiDAR
+        seg_json = json.loads((b["out"] / "extract" / "training" / b["segment"] / "segment.json").read_text())
+        assert seg_json["cameras"]["1"].get("distortion_model", "plumb_bob") == lens
+        bad, total, h_err = mcap_truth_agreement(b["root"], b["out"])
+        shifts = image_offsets_px(b["spec"], b["out"])
+        bias = float(np.abs(np.median(shifts, axis=0)).max())  # a lens undone wrongly shifts the image
+        figures[lens] = (bad / total, float(np.percentile(h_err, 95)), bias,
+                         float(np.percentile(np.abs(shifts), 95)), source["base_height_m"] - ROS2_BASE_HEIGHT_M)
+        assert verify.run(VerifyConfig(out=str(b["out"]))) == 0
+    print("\nlens: GT off truth, H p95 px, image shift |median| / p95 |shift| px, base height error m")
+    for lens, f in figures.items():
+        print(f"{lens:20s} {f[0]:.3%} {f[1]:.4f} {f[2]:.3f} {f[3]:.3f} {f[4]:+.5f}")
+    ref = figures["plumb_bob"]
+    for lens in ("rational_polynomial", "equidistant"):
+        gt, h95, bias, shift95, _ = figures[lens]
+        assert gt <= ref[0] + 0.005 and h95 <= ref[1] + 0.01  # as closely as the plumb_bob drive
+        # The image itself: no shift against the pinhole view (measured |median| 0.03-0.06 px, patch noise of
+        # 64 px phase correlation at 320 px; a lens read as plumb_bob is off by pixels), a little more spread (a
+        # barrel lens samples the periphery more coarsely).
+        assert bias < 0.15 and shift95 < 2.0 * ref[3] + 0.1
