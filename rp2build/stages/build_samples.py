@@ -605,16 +605,28 @@ class _SegmentBuilder:
         self.scene, _ = classify_scene(features, config.scenes)
         self.poses = _read_poses(self.ext / "poses.parquet", task.segment)
         self.spacing = LidarSpacing.from_calibration((self.info.get("lidars") or {}).get("1"), config.lidar_columns)
-        self.cameras: dict[int, _CameraSetup] = {}
+        self.cameras: dict[tuple[int, int], _CameraSetup] = {}
         self.pairs = sorted((int(t), int(c), int(s)) for c, t, s in self.info["plan"]["pairs"])
 
-    def camera(self, cam: int) -> _CameraSetup:
-        if cam not in self.cameras:
+    def camera(self, cam: int, t: int | None = None) -> _CameraSetup:
+        """The camera as the image of frame ``t`` was taken: its calibration in force at ``t`` (``segment.json``
+        ``camera_versions``, when the calibration changes during the recording; else the one calibration)."""
+        version = self.calibration_version(cam, t)
+        if (cam, version) not in self.cameras:
             cal = (self.info.get("cameras") or {}).get(str(cam))
+            if version:
+                cal = self.info["camera_versions"][str(cam)][version]
             if cal is None:
                 raise InputError(f"segment.json has no calibration of camera {cam}", segment=self.task.segment)
-            self.cameras[cam] = _camera_setup(cam, cal, self.config)
-        return self.cameras[cam]
+            self.cameras[(cam, version)] = _camera_setup(cam, cal, self.config)
+        return self.cameras[(cam, version)]
+
+    def calibration_version(self, cam: int, t: int | None) -> int:
+        """Index of the calibration of camera ``cam`` in force at frame ``t`` (0 without changes)."""
+        versions = (self.info.get("camera_versions") or {}).get(str(cam))
+        if not versions or t is None:
+            return 0
+        return max(0, sum(1 for v in versions if int(v["from_us"]) <= t) - 1)
 
     def pose(self, t: int, cam: int) -> _Pose:
         p = self.poses.get((t, cam))
@@ -699,7 +711,9 @@ class _SegmentBuilder:
         self, t: int, cam_id: int, s: int, images: _SortedRows, lidar: _SortedRows, processed: dict, stats: Counter
     ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         config = self.config
-        cam = self.camera(cam_id)
+        cam = self.camera(cam_id, t)
+        if self.calibration_version(cam_id, s) != self.calibration_version(cam_id, t):
+            raise _Skip("calibration_change")  # one stored K per sample: the two images must share a calibration
         pose_t, pose_s = self.pose(t, cam_id), self.pose(s, cam_id)
         if pose_t.camera_world_from_vehicle is None or pose_s.camera_world_from_vehicle is None:
             raise _Skip("invalid_pose")

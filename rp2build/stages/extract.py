@@ -525,6 +525,13 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         features = segment_features(stamps, velocities[feature_camera], stats)
 
         views = {cam: CameraView.of(calibrations[cam], config.visibility_margin_px) for cam in cameras}
+        # A calibration that changes mid-recording (MCAP: a new CameraInfo): each image uses the one in force at
+        # its stamp; ``versions`` holds (from_us, view) of each camera that changes.
+        versions: dict[int, list[tuple[int, CameraCalibration]]] = {}
+        if hasattr(segment, "camera_calibration_versions"):
+            versions = {cam: v for cam in cameras if len(v := segment.camera_calibration_versions(cam)) > 1}
+        version_views = {cam: [(t0, CameraView.of(c, config.visibility_margin_px)) for t0, c in v]
+                         for cam, v in versions.items()}  # fmt: skip
         vehicle_from_cam = {cam: np.asarray(calibrations[cam].vehicle_from_cam, dtype=np.float64) for cam in cameras}
         labelled_set = set(labelled)
         prior_candidates = [t for t in labelled if t in with_lidar]
@@ -564,7 +571,10 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                     for cam in sorted(cams_here):
                         pose = _pose_or_none(camera_poses[cam].get(t))
                         if pose is not None:
-                            frame_views[cam] = (views[cam], pose, vehicle_from_cam[cam])
+                            view = views[cam]
+                            if cam in version_views:
+                                view = [v for t0, v in version_views[cam] if t0 <= t][-1]
+                            frame_views[cam] = (view, pose, vehicle_from_cam[cam])
                     if lidar is None or n_points == 0:
                         spill.add(t, _KeptLidar(t in labelled_set, np.zeros((0, 3), np.float32),
                                                 np.zeros(0, np.int8), np.zeros(0, np.int8)))  # fmt: skip
@@ -616,6 +626,8 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "input": inputs,
         "features": features.as_dict(),
         "cameras": {str(c): _calibration_dict(cal) for c, cal in sorted(calibrations.items())},
+        **({"camera_versions": {str(c): [{"from_us": int(t0), **_calibration_dict(cal)} for t0, cal in v]
+                                for c, v in sorted(versions.items())}} if versions else {}),  # fmt: skip
         "lidars": {str(k): _lidar_calibration_dict(cal) for k, cal in sorted(lidar_calibrations.items())},
         "sampling_cameras": list(cameras),
         "plan": plan.as_dict(),

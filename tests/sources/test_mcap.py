@@ -487,3 +487,42 @@ def test_lenses_and_corner_lidars_build_with_defaults_and_agree_with_the_truth(l
         # 64 px phase correlation at 320 px; a lens read as plumb_bob is off by pixels), a little more spread (a
         # barrel lens samples the periphery more coarsely).
         assert bias < 0.15 and shift95 < 2.0 * ref[3] + 0.1
+
+
+def test_a_calibration_that_changes_mid_recording_is_used_from_its_stamp(tmp_path):
+    from rp2build.sources.synthetic import resolve_segments
+
+    config = SynthConfig(out=str(tmp_path / "d"), recalibrate_at=2, **LENS_DRIVE)
+    (seg,) = run(config)
+    spec = resolve_segments(config)[0]
+    ds = McapDataset(str(tmp_path / "d"))
+    recording = ds.open_segment("training", seg.segment)
+    (t0, first), (t1, second) = recording.camera_calibration_versions(1)
+    stamps = recording.frame_timestamps()
+    assert t0 == 0 and t1 == stamps[2]  # the new CameraInfo comes with the image of frame 2
+    assert second.f_u_px == pytest.approx(first.f_u_px * 1.04) and second.c_u_px == pytest.approx(first.c_u_px + 3)
+    assert recording.camera_calibration_at(1, stamps[1]) is first
+    assert recording.camera_calibration_at(1, stamps[3]) is second
+    out = tmp_path / "o"
+    assert cli.main(["run", "--input", str(tmp_path / "d"), "--out", str(out), "--config",
+                     str(write_pipeline(tmp_path))]) == 0  # fmt: skip
+    dataset = json.loads((out / "dataset.json").read_text())
+    source = dataset["segments"][seg.segment]["source"]
+    assert source["calibration_changes"] == {"1": 1} and source["base_height_method"] == "lidar_ground"
+    # Pairs (1, 0) and (3, 2) use one calibration each; (2, 1) spans the change and is counted.
+    assert dataset["segments"][seg.segment]["skipped"] == {"calibration_change": 1}
+    rows = [r for s in sorted((out / "samples").glob("*/*.parquet"))
+            for r in iter_sample_rows(s, columns=["timestamp_target_us", "intrinsics"])]  # fmt: skip
+    assert [r["timestamp_target_us"] for r in rows] == [stamps[1], stamps[3]]
+    assert rows[1]["intrinsics"][0] == pytest.approx(rows[0]["intrinsics"][0] * 1.04)
+    shifts = image_offsets_px(spec, out)  # each stored image matches the pinhole view of its own K
+    assert np.abs(np.median(shifts, axis=0)).max() < 0.15 and np.percentile(np.abs(shifts), 95) < 0.7
+    assert cli.main(["verify", str(out)]) == 0
+
+
+def write_pipeline(tmp_path: Path) -> Path:
+    """The packaged pipeline with only the image geometry of the tiny drives (no [extract.mcap] table)."""
+    path = tmp_path / "tiny.toml"
+    path.write_text("[sampling]\npairs_training = 0\npairs_validation = 0\n\n"
+                    f"[build_samples]\ncrop = {list(CROP)}\nresize = {list(RESIZE)}\n")  # fmt: skip
+    return path

@@ -75,6 +75,9 @@ class SynthConfig:
     corner_lidars: int = field(
         default=0, metadata={"help": "MCAP formats: extra 16-beam LiDAR topics at the front bumper corners (0-2)"}
     )
+    recalibrate_at: int = field(
+        default=0, metadata={"help": "MCAP formats: from this frame on, a new camera calibration (0: never)"}
+    )
     overwrite: bool = field(default=False, metadata={"help": "rewrite segments that are already complete"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 

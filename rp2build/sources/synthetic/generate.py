@@ -95,10 +95,11 @@ def write_segment(spec: SegmentSpec, root: str | Path, *, overwrite: bool = Fals
 def run(config: SynthConfig) -> list[SyntheticSegment]:
     """Write every segment ``config`` asks for under ``config.out``; returns what was written (in order)."""
     specs = resolve_segments(config)
-    if config.format == "waymo" and (config.lens != "plumb_bob" or config.corner_lidars):
+    if config.format == "waymo" and (config.lens != "plumb_bob" or config.corner_lidars or config.recalibrate_at):
         from rp2build.errors import ConfigError
 
-        raise ConfigError("synth: --lens and --corner-lidars are options of the MCAP formats (--format mcap ...)")
+        raise ConfigError("synth: --lens, --corner-lidars and --recalibrate-at are options of the MCAP formats "
+                          "(--format mcap ...)")
     out = []
     for spec in specs:
         if config.format == "waymo":
@@ -108,7 +109,8 @@ def run(config: SynthConfig) -> list[SyntheticSegment]:
 
             seg = write_segment_mcap(spec, config.out, families_of(config.format), overwrite=config.overwrite,
                                      progress=config.progress, lens=config.lens,
-                                     corner_lidars=config.corner_lidars)  # fmt: skip
+                                     corner_lidars=config.corner_lidars,
+                                     recalibrate_at=config.recalibrate_at)  # fmt: skip
         tqdm.write(f"rp2build synth: {seg}")
         out.append(seg)
     return out

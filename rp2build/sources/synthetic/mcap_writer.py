@@ -21,6 +21,8 @@ Options for the cases real robots have (:func:`write_segment_mcap`; ``rp2build s
 - ``lens``: every camera ``rational_polynomial`` (:data:`LENSES`: 8 coefficients, k4..k6 non-zero) or
   ``equidistant`` (OpenCV fisheye; Foxglove's name ``kannala_brandt``) instead of ``plumb_bob``; the raw image is
   rendered through that lens with this module's own inversion of the model (no reader or geometry code);
+- ``recalibrate_at`` (a frame index, 0: never): from that frame on every camera has a new calibration (focal
+  length +4 %, principal point 3 px right; a new ``CameraInfo``) and its images are rendered with it;
 - ``corner_lidars`` (0-2): 16-beam LiDARs at the front bumper corners (``/lidar/front_left/points``,
   ``/lidar/front_right/points``, frames ``lidar_front_left`` ...), pitched down at the road, fired like TOP.
 
@@ -228,13 +230,32 @@ def lens_rays(K: np.ndarray, width: int, height: int, model: str, d: np.ndarray)
     return rays, ok.reshape(height, width)
 
 
-def use_lens(drive: Drive, lens: str) -> None:
-    """Give every camera of ``drive`` the lens ``lens`` (same ``K``): its rig (for the truth and the
-    calibration messages) and its renderer's rays."""
+#: What ``recalibrate_at`` changes: focal lengths scaled, principal point moved (pixels).
+RECALIBRATION_SCALE, RECALIBRATION_SHIFT_PX = 1.04, 3.0
+
+
+def recalibrate(drive: Drive, lens: str) -> None:
+    """The new calibration of ``recalibrate_at``: every camera's focal lengths times 1.04 and principal point
+    3 px to the right (same lens coefficients), for the messages and the images rendered from now on."""
+    for cam, rig in sorted(drive.rigs.items()):
+        f_u, f_v = rig.f_u_px * RECALIBRATION_SCALE, rig.f_v_px * RECALIBRATION_SCALE
+        c_u = rig.c_u_px + RECALIBRATION_SHIFT_PX
+        intr = Intrinsics.from_waymo(f_u, f_v, c_u, rig.c_v_px, rig.distortion, rig.width_px, rig.height_px,
+                                     rig.intrinsics.model)  # fmt: skip
+        drive.rigs[cam] = dataclasses.replace(rig, f_u_px=f_u, f_v_px=f_v, c_u_px=c_u, intrinsics=intr)
+        drive._renderers.pop(cam, None)  # rebuilt for the new rig on the next image
+        use_lens(drive, lens, cameras=(cam,))
+
+
+def use_lens(drive: Drive, lens: str, cameras: Sequence[int] | None = None) -> None:
+    """Give every camera of ``drive`` (or of ``cameras``) the lens ``lens`` (same ``K``): its rig (for the truth
+    and the calibration messages) and its renderer's rays."""
     if lens == "plumb_bob":
         return
     d = np.array(LENSES[lens], np.float64)
     for cam, rig in sorted(drive.rigs.items()):
+        if cameras is not None and cam not in cameras:
+            continue
         K = rig.intrinsics.K
         intr = Intrinsics(K=K, width_px=rig.width_px, height_px=rig.height_px, distortion=d, model=lens)
         new = dataclasses.replace(rig, distortion=d, intrinsics=intr)
@@ -425,7 +446,7 @@ def _static_edges(drive: Drive, family: str, corners: Sequence[tuple[str, LidarR
 
 
 def write_recordings(drive: Drive, paths: dict[str, Path], *, progress: bool = True, lens: str = "plumb_bob",
-                     corner_lidars: int = 0) -> None:  # fmt: skip
+                     corner_lidars: int = 0, recalibrate_at: int = 0) -> None:  # fmt: skip
     """Render the drive once and write one recording per family (``paths``: family -> file); ``lens`` and
     ``corner_lidars`` as in the module docstring (``lens`` must already be applied: :func:`use_lens`)."""
     from tqdm import tqdm
@@ -452,6 +473,8 @@ def write_recordings(drive: Drive, paths: dict[str, Path], *, progress: bool = T
                    disable=None if progress else True)  # fmt: skip
         try:
             for i in range(spec.frames):
+                if recalibrate_at and i == recalibrate_at:
+                    recalibrate(drive, lens)
                 frame = drive.frame(i)
                 frame_end_ns = (frame.timestamp_us + FRAME_PERIOD_US) * 1000
                 while odom_next < stamps.size and (stamps[odom_next] < frame_end_ns or i == spec.frames - 1):
@@ -507,12 +530,13 @@ def _complete(path: Path, root: Path, spec: SegmentSpec, params: dict) -> bool:
 
 def write_segment_mcap(spec: SegmentSpec, root: str | Path, families: Sequence[str] = FAMILIES, *,
                        overwrite: bool = False, progress: bool = True, lens: str = "plumb_bob",
-                       corner_lidars: int = 0) -> Any:  # fmt: skip
+                       corner_lidars: int = 0, recalibrate_at: int = 0) -> Any:  # fmt: skip
     """Generate one segment and write its recordings (one per family) and truth; returns a ``SyntheticSegment``
     whose ``paths`` map ``mcap-<family>`` to the files.
 
-    The truth json gains ``mcap``: the lens, each family's ``base_link`` height above the road and the corner
-    LiDARs' extrinsics (``vehicle_from_lidar``, row-major 16 values).
+    The truth json gains ``mcap``: the lens, each family's ``base_link`` height above the road, the corner
+    LiDARs' extrinsics (``vehicle_from_lidar``, row-major 16 values) and the recalibration (first frame, scale,
+    shift); the truth arrays keep the first calibration.
     """
     from rp2build.errors import ConfigError
     from rp2build.sources.synthetic.generate import SyntheticSegment
@@ -521,6 +545,8 @@ def write_segment_mcap(spec: SegmentSpec, root: str | Path, families: Sequence[s
         raise ConfigError(f"synth: lens must be one of {list(LENSES)}, got {lens!r}")
     if not 0 <= corner_lidars <= len(CORNER_LIDARS):
         raise ConfigError(f"synth: corner_lidars must be in [0, {len(CORNER_LIDARS)}], got {corner_lidars}")
+    if not 0 <= recalibrate_at < spec.frames:
+        raise ConfigError(f"synth: recalibrate_at must be a frame index in [0, {spec.frames}), got {recalibrate_at}")
     start = time.perf_counter()
     fams = tuple(dict.fromkeys(families))
     drive = Drive(spec)
@@ -531,6 +557,8 @@ def write_segment_mcap(spec: SegmentSpec, root: str | Path, families: Sequence[s
         "base_link_height_m": {FOXGLOVE: 0.0, ROS2: ROS2_BASE_HEIGHT_M},
         "corner_lidars": {name: [float(v) for v in rig.vehicle_from_lidar.reshape(16)]
                           for name, rig in (corner_lidar(k) for k in range(corner_lidars))},
+        "recalibration": {"from_frame": recalibrate_at, "focal_scale": RECALIBRATION_SCALE,
+                          "c_u_shift_px": RECALIBRATION_SHIFT_PX} if recalibrate_at else None,
     }  # fmt: skip
     roots = {f: family_root(root, f, fams) for f in fams}
     paths = {f: recording_path(roots[f], spec.split, spec.name) for f in fams}
@@ -543,8 +571,9 @@ def write_segment_mcap(spec: SegmentSpec, root: str | Path, families: Sequence[s
     for f in todo:
         truth_paths(roots[f], spec.split, spec.name)[1].unlink(missing_ok=True)
         paths[f].parent.mkdir(parents=True, exist_ok=True)
-    write_recordings(drive, todo, progress=progress, lens=lens, corner_lidars=corner_lidars)
-    arrays = build_truth_arrays(drive)
+    arrays = build_truth_arrays(drive)  # before a recalibration changes the rigs
+    write_recordings(drive, todo, progress=progress, lens=lens, corner_lidars=corner_lidars,
+                     recalibrate_at=recalibrate_at)  # fmt: skip
     for f in todo:
         write_truth(roots[f], spec.split, spec.name, arrays, params)
     return SyntheticSegment(spec.split, spec.name, spec.frames, spec.scene, shown, str(npz), str(js), False,
