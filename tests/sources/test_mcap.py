@@ -526,3 +526,32 @@ def write_pipeline(tmp_path: Path) -> Path:
     path.write_text("[sampling]\npairs_training = 0\npairs_validation = 0\n\n"
                     f"[build_samples]\ncrop = {list(CROP)}\nresize = {list(RESIZE)}\n")  # fmt: skip
     return path
+
+
+def test_a_recording_without_footer_is_read_as_far_as_it_is_whole_and_a_broken_one_fails_alone(drive, tmp_path,
+                                                                                                 capfd):  # fmt: skip
+    folder = tmp_path / "in" / "training"
+    folder.mkdir(parents=True)
+    data = drive[ROS2].read_bytes()
+    (folder / "cut.mcap").write_bytes(data[:-300])  # a recorder killed before its footer
+    (folder / "half.mcap").write_bytes(data[: len(data) // 2])  # ... or half-way through
+    (folder / "good.mcap").write_bytes(data)
+    (folder / "noise.mcap").write_bytes(np.random.default_rng(0).bytes(5000))
+    out = tmp_path / "out"
+    assert extract.run(ExtractConfig(input=str(tmp_path / "in"), out=str(out), mcap=mcap_config(ROS2),
+                                     sampling=EVERY_PAIR)) == 1  # fmt: skip
+    err = capfd.readouterr().err
+    assert re.search(r"warning: cut \(.*cut\.mcap\): the MCAP file has no footer .*: read \d+ messages as far as its "
+                     r"records are whole; the last \d+ bytes", err), err  # fmt: skip
+    markers = {n: json.loads((out / "extract" / "training" / n / "_DONE.json").read_text())
+               for n in ("cut", "half", "good")}  # fmt: skip
+    assert markers["cut"]["pairs"] == markers["good"]["pairs"] == 5 and 0 < markers["half"]["pairs"] < 5
+    lost = markers["cut"]["source"]["truncated"]  # 300 bytes of the summary and footer: no message lost
+    assert lost["bytes"] == len(data) - 300 and 0 < lost["bytes_lost"] < 300 and lost["torn"]["record"] == "other"
+    half = markers["half"]["source"]["truncated"]  # half-way: the torn chunk's messages are lost, with their times
+    assert half["torn"]["record"] == "chunk" and half["bytes_lost"] > 0
+    assert re.search(r"warning: half .*a torn chunk: its messages, logged from t=\d+\.\d+ s to t=\d+\.\d+ s, are lost",
+                     err), err  # fmt: skip
+    assert "truncated" not in markers["good"]["source"]
+    failed = json.loads((out / "extract" / "_failed" / "training__noise.json").read_text())
+    assert failed["type"] == "InputError" and "noise.mcap" in failed["error"] and "cannot read" in failed["error"]

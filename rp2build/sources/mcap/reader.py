@@ -205,6 +205,24 @@ def _is_cloud_schema(schema: Any, channel: Any) -> bool:
     return channel.message_encoding == "protobuf" and name in FOXGLOVE_SCHEMAS[CLOUD]
 
 
+def _torn_record(fh: Any, offset: int, size: int) -> dict[str, Any]:
+    """What the incomplete last record of a truncated MCAP file was: ``record`` ``chunk`` (with
+    ``lost_log_time_ns``, the log-time span of its messages, when its header survived), ``message``, ``other``
+    or ``none`` (the file ends on a record boundary)."""
+    if offset >= size:
+        return {"record": "none"}
+    fh.seek(offset)
+    head = fh.read(1 + 8 + 16)
+    opcode = head[0]
+    if opcode == 0x06:  # Chunk: length u64, then message_start_time u64, message_end_time u64
+        out: dict[str, Any] = {"record": "chunk"}
+        if len(head) == 25:
+            start, end = struct.unpack("<QQ", head[9:25])
+            out["lost_log_time_ns"] = [int(start), int(end)]
+        return out
+    return {"record": "message" if opcode == 0x05 else "other"}
+
+
 def _same_calibration(a: CalibrationMsg, b: CalibrationMsg) -> bool:
     same = (a.width_px, a.height_px, a.distortion_model, frame_name(a.frame_id)) == (
         b.width_px, b.height_px, b.distortion_model, frame_name(b.frame_id))  # fmt: skip
@@ -433,14 +451,21 @@ class McapSegment:
                                                                               rec.log_time >= end_ns):  # fmt: skip
                         continue
                     yield schemas.get(channel.schema_id), channel, rec
+            torn = _torn_record(fh, whole_end, size)
         if "truncated" not in self._warned:
             self._warned.add("truncated")
             lost = size - whole_end
+            what = {"chunk": "a torn chunk: its messages, logged from {} to {}, are lost",
+                    "message": "a torn message", "other": "a torn index or summary record: no message is lost",
+                    "none": "no torn record: no message is lost"}[torn["record"]]  # fmt: skip
+            if torn["record"] == "chunk":
+                span = torn.get("lost_log_time_ns")
+                what = what.format(*(_t(v) for v in span)) if span else "a torn chunk: its messages are lost"
             self.warn(f"the MCAP file has no footer (a recorder stopped while writing): read {count} messages as far "
-                      f"as its records are whole; the last {lost} bytes ({100.0 * lost / max(size, 1):.2f} % of the "
-                      f"file: a torn record and the index) are lost")  # fmt: skip
+                      f"as its records are whole; the last {lost} bytes of the file ({100.0 * lost / max(size, 1):.2f} "
+                      f"%) are {what}; the summary and footer are missing")  # fmt: skip
             self._cache.setdefault("notes", {})["truncated"] = {"messages_read": count, "bytes_lost": lost,
-                                                                "bytes": size}  # fmt: skip
+                                                                "bytes": size, "torn": torn}  # fmt: skip
 
     def warn(self, text: str) -> None:
         """A warning on stderr naming the recording, also kept for ``dataset.json`` (:meth:`notes`)."""
@@ -1008,9 +1033,9 @@ class McapSegment:
         topics = sorted({k[0] for k in wanted})
         start, end = min(k[1] for k in wanted), max(k[1] for k in wanted) + 1
         occurrence: Counter[tuple[str, int]] = Counter()
-        with self._reader() as reader:
-            for schema, channel, message in reader.iter_messages(topics=topics, starting_at=start, ending_before=end,
-                                                                 log_time_order=True):  # fmt: skip
+        messages = self._messages(topics, start, end)
+        try:
+            for schema, channel, message in messages:
                 topic, log_ns = channel.topic, int(message.log_time)
                 key = (topic, log_ns, occurrence[(topic, log_ns)])
                 occurrence[(topic, log_ns)] += 1
@@ -1019,6 +1044,8 @@ class McapSegment:
                     yield key, self._decode(self._kinds[topic], topic, schema, channel, message)
                     if not wanted:
                         return
+        finally:
+            messages.close()
         if wanted:
             topic, log_ns, _ = min(wanted, key=lambda k: k[1])
             raise self.error(f"topic {topic} at {_t(log_ns)}: a message of the index was not found again")
