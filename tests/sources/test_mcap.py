@@ -555,3 +555,28 @@ def test_a_recording_without_footer_is_read_as_far_as_it_is_whole_and_a_broken_o
     assert "truncated" not in markers["good"]["source"]
     failed = json.loads((out / "extract" / "_failed" / "training__noise.json").read_text())
     assert failed["type"] == "InputError" and "noise.mcap" in failed["error"] and "cannot read" in failed["error"]
+
+
+def test_a_camera_readout_in_the_pipeline_file_makes_it_rolling_shutter(drive):
+    ref = {f.timestamp_us + FRONT_OFFSET_US: f.cameras[1] for f in waymo_segment(drive).iter_frames(
+        cameras=(1,), lasers=(), with_images=False, with_lidar=False)}  # fmt: skip
+    glob = mcap_segment(drive[ROS2], ROS2)
+    assert glob.camera_calibration(1).rolling_shutter_direction == 5  # default: a global shutter
+    seg = mcap_segment(drive[ROS2], ROS2, readout_s=(0.0305,), readout_directions=("top_to_bottom",))
+    assert seg.camera_calibration(1).rolling_shutter_direction == 1  # Waymo TOP_TO_BOTTOM
+    for g, f in zip(glob.iter_frames(cameras=(1,), lasers=(), with_images=False, with_lidar=False),
+                    seg.iter_frames(cameras=(1,), lasers=(), with_images=False, with_lidar=False), strict=True):
+        a, b = g.cameras[1], f.cameras[1]
+        assert a.readout_done_time_s == a.trigger_time_s == a.pose_timestamp_s and a.shutter_s == 0.0
+        # The stamp is when the first row is read: trigger = stamp, readout_done = trigger + readout.
+        assert b.trigger_time_s == b.pose_timestamp_s == a.pose_timestamp_s and b.shutter_s == 0.0
+        assert b.readout_done_time_s - b.trigger_time_s == pytest.approx(0.0305, abs=5e-7)  # epoch seconds: float64
+        # Angular velocity from the pose track (vehicle axes); the synthetic truth's rate has the same size.
+        want = ref[g.timestamp_us].angular_velocity_radps
+        assert np.linalg.norm(b.angular_velocity_radps) == pytest.approx(np.linalg.norm(want), abs=2e-3)
+        assert b.angular_velocity_radps[2] == pytest.approx(want[2], abs=2e-3)
+    for bad, match in (({"readout_s": (0.03, 0.03)}, "one per camera"),
+                       ({"readout_s": (0.03,), "readout_directions": ("sideways",)}, "is not one of"),
+                       ({"readout_s": (-0.01,)}, r"must be in \[0, 1\)")):  # fmt: skip
+        with pytest.raises(ConfigError, match=match):
+            McapDataset(str(drive[ROS2]), mcap_config(ROS2, **bad))
