@@ -580,3 +580,33 @@ def test_a_camera_readout_in_the_pipeline_file_makes_it_rolling_shutter(drive):
                        ({"readout_s": (-0.01,)}, r"must be in \[0, 1\)")):  # fmt: skip
         with pytest.raises(ConfigError, match=match):
             McapDataset(str(drive[ROS2]), mcap_config(ROS2, **bad))
+
+
+@pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
+def test_an_unknown_distortion_model_names_topic_and_model(drive, family, tmp_path):
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    if family == ROS2:
+        from mcap_ros2.decoder import DecoderFactory
+
+        decode = DecoderFactory()
+
+        def change(schema, channel, message):
+            if not channel.topic.endswith("camera_info"):
+                return keep(schema, channel, message)
+            msg = decode.decoder_for(channel.message_encoding, schema)(message.data)
+            msg.distortion_model = "double_sphere"
+            return schema, channel, serialize_dynamic(schema.name, schema.data.decode())[schema.name](msg)
+    else:
+        from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+        def change(schema, channel, message):
+            if not channel.topic.endswith("camera_info"):
+                return keep(schema, channel, message)
+            msg = CameraCalibration.FromString(message.data)
+            msg.distortion_model = "double_sphere"
+            return schema, channel, msg.SerializeToString()
+
+    text = error_of(rewrite(drive[family], tmp_path / "x.mcap", change), family)
+    assert "camera FRONT (1), /camera/front/camera_info at t=1" in text
+    assert "distortion model 'double_sphere' is not supported (one of equidistant, fisheye" in text
