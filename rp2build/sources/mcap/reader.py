@@ -8,10 +8,13 @@ their folder) and ``<input>/*.mcap`` (``recording_split``). The topics and frame
 
 Frames and conventions (REP 103 / REP 105, ``GEOMETRY.md``):
 
-- ``vehicle`` is ``McapConfig.base_frame`` (REP 103 body frame: x forward, y left, z up) moved down by
-  ``base_height_m`` so that its origin is on the road: ``vehicle_from_base`` is a translation by
-  ``(0, 0, base_height_m)``. Use ``base_footprint`` (REP 105, on the ground) with 0, or ``base_link`` with its
-  height above the road. The first LiDAR frame read is checked: its road must lie near ``z = 0``.
+- ``vehicle`` is ``McapConfig.base_frame`` (REP 103 body frame: x forward, y left, z up) moved down by its
+  height above the road so that its origin is on the road: ``vehicle_from_base`` is a translation by
+  ``(0, 0, h)``. ``h`` is ``base_height_m`` when given (0 for ``base_footprint``, REP 105), else estimated from the
+  main LiDAR's ground under and ahead of the vehicle over the first ``ground_estimate_s`` seconds
+  (:meth:`McapSegment.base_height`: a robust plane fit per cloud, the median over the clouds); a given value
+  that disagrees with the estimate by more than ``max_ground_offset_m`` is a warning with both numbers. Value
+  and method go to ``dataset.json`` (:meth:`McapSegment.notes`, through the extract marker).
 - ``world`` is ``McapConfig.world_frame`` (REP 105 ``odom`` or ``map``; z up, checked at the first pose).
 - The frame of a camera message (``header.frame_id`` / ``frame_id``) is its optical frame (REP 103
   ``*_optical_frame``: x right, y down, z forward; also what ``sensor_msgs/CameraInfo`` and
@@ -21,8 +24,15 @@ Frames and conventions (REP 103 / REP 105, ``GEOMETRY.md``):
 - Sensor extrinsics come from static transforms only (``tf_static_topics``, or edges of ``tf_topics`` that never
   change); a missing one is an error naming both frames.
 - Intrinsics: ``K`` of CameraInfo / CameraCalibration is in the pixel-centre convention; Waymo's edge convention
-  of :class:`records.CameraCalibration` is ``c_u = K[0, 2] + 0.5``. Distortion: ``plumb_bob`` (or
-  ``rational_polynomial`` with k4..k6 = 0), OpenCV ``[k1, k2, p1, p2, k3]``.
+  of :class:`records.CameraCalibration` is ``c_u = K[0, 2] + 0.5``. Distortion (``distortion_model``):
+  ``plumb_bob`` / ``radtan`` OpenCV ``[k1, k2, p1, p2, k3]``; ``rational_polynomial`` the 8 OpenCV coefficients
+  (with k4..k6 = 0 it is plumb_bob); ``equidistant`` / ``fisheye`` / ``kannala_brandt`` OpenCV's fisheye
+  ``[k1, k2, k3, k4]`` (:mod:`rp2build.geometry.camera`); any other model is an error naming topic and model.
+- Calibration changes (a new, different ``CameraInfo``): each image uses the calibration in force at its stamp
+  (:meth:`McapSegment.camera_calibration_versions`); the changes are counted in ``dataset.json``.
+- Shutter: global by default; ``readout_s`` / ``readout_directions`` of the pipeline file make a camera
+  rolling-shutter (Waymo fields: the image stamp is when the first row or column is read, ``trigger`` = stamp,
+  ``shutter`` = 0, ``readout_done`` = trigger + readout). Angular velocity: from the pose track, vehicle axes.
 
 Time (integer nanoseconds inside, microseconds in the records):
 
@@ -36,13 +46,18 @@ Time (integer nanoseconds inside, microseconds in the records):
   any time between two messages at most ``max_pose_gap_s`` apart (linear in translation, slerp in rotation),
   never extrapolated. A frame outside the poses gets a NaN pose and no camera pose (the pair plan counts it as
   ``invalid_pose``).
-- LiDAR: the frame takes the cloud whose stamp is nearest its image (ties: the earlier), within
-  ``max_cloud_offset_s``. Each point is taken to ``world`` with the pose at its own time (``point_time_field``,
+- LiDAR: ``points_topics`` (default: every ``PointCloud2`` / ``foxglove.PointCloud`` topic whose frame has a
+  static transform to the base frame, the densest first: the main LiDAR). Per topic, the frame takes the cloud
+  whose stamp is nearest its image (ties: the earlier), within ``max_cloud_offset_s`` (the main LiDAR's is
+  required); the clouds are merged as laser TOP, ``LidarPoints.laser`` = 1 for the main topic, 2, 3 ... for the
+  others. Each point is taken to ``world`` with the pose at its own time (``point_time_field``,
   when the cloud has it; else the cloud's stamp) and back into the frame's ``vehicle`` frame at the image time:
   ``vehicle_t_from_cloud = inv(world_from_vehicle(t_image)) @ world_from_base(t_point) @ base_from_cloud``.
   Points whose time has no pose are dropped. No labels: ``LidarPoints.labels`` is None (the plane falls back
-  to the unlabelled fit). The cloud topic is laser TOP (1); its ``LidarCalibration`` holds the static extrinsic
-  and, from the first cloud, the beam inclinations (per ``ring`` field when present, else the elevation range).
+  to the unlabelled fit). TOP's ``LidarCalibration`` is the main LiDAR's: static extrinsic and, from its first
+  cloud, the beam inclinations (per ``ring`` field when present, else the elevation range).
+- A file without footer (a recorder killed while writing) is read as far as its records are whole, with a
+  warning saying what was lost (recorded in ``dataset.json``); an unreadable file fails its segment only.
 - Velocities: central differences of the pose track over +-10 ms. No ``stats`` and no labelled frames.
 
 Memory: :meth:`McapSegment.iter_frames` streams the wanted image and cloud messages in log-time order (only
