@@ -610,3 +610,11 @@ def test_an_unknown_distortion_model_names_topic_and_model(drive, family, tmp_pa
     text = error_of(rewrite(drive[family], tmp_path / "x.mcap", change), family)
     assert "camera FRONT (1), /camera/front/camera_info at t=1" in text
     assert "distortion model 'double_sphere' is not supported (one of equidistant, fisheye" in text
+
+
+def test_the_ground_height_of_a_car_standing_still_among_moving_cars(tmp_path):
+    (seg,) = run(SynthConfig(out=str(tmp_path / "d"), frames=3, width=64, height=43, speed_mps=0.0, moving_cars=3,
+                             seed=5, progress=False, format="mcap-ros2"))  # fmt: skip
+    found = McapDataset(str(tmp_path / "d")).open_segment("training", seg.segment).base_height()
+    assert found["base_height_method"] == "lidar_ground" and found["lidar_ground_clouds"] == 3
+    assert abs(found["base_height_m"] - ROS2_BASE_HEIGHT_M) < 0.003, found
