@@ -526,11 +526,12 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
 
         views = {cam: CameraView.of(calibrations[cam], config.visibility_margin_px) for cam in cameras}
         # A calibration that changes mid-recording (MCAP: a new CameraInfo): each image uses the one in force at
-        # its stamp; ``versions`` holds (from_us, view) of each camera that changes.
+        # its stamp; ``versions`` holds (from_us, calibration) of each camera that changes.
         versions: dict[int, list[tuple[int, CameraCalibration]]] = {}
         if hasattr(segment, "camera_calibration_versions"):
             versions = {cam: v for cam in cameras if len(v := segment.camera_calibration_versions(cam)) > 1}
-        version_views = {cam: [(t0, CameraView.of(c, config.visibility_margin_px)) for t0, c in v]
+        version_views = {cam: [(t0, CameraView.of(c, config.visibility_margin_px),
+                                np.asarray(c.vehicle_from_cam, dtype=np.float64)) for t0, c in v]
                          for cam, v in versions.items()}  # fmt: skip
         vehicle_from_cam = {cam: np.asarray(calibrations[cam].vehicle_from_cam, dtype=np.float64) for cam in cameras}
         labelled_set = set(labelled)
@@ -571,10 +572,10 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                     for cam in sorted(cams_here):
                         pose = _pose_or_none(camera_poses[cam].get(t))
                         if pose is not None:
-                            view = views[cam]
+                            view, mount = views[cam], vehicle_from_cam[cam]
                             if cam in version_views:
-                                view = [v for t0, v in version_views[cam] if t0 <= t][-1]
-                            frame_views[cam] = (view, pose, vehicle_from_cam[cam])
+                                _, view, mount = [v for v in version_views[cam] if v[0] <= t][-1]
+                            frame_views[cam] = (view, pose, mount)
                     if lidar is None or n_points == 0:
                         spill.add(t, _KeptLidar(t in labelled_set, np.zeros((0, 3), np.float32),
                                                 np.zeros(0, np.int8), np.zeros(0, np.int8)))  # fmt: skip
