@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from rp2build import cli
-from rp2build.config import BuildSamplesConfig, ExtractConfig, FitPlanesConfig, SamplingConfig, VerifyConfig
+from rp2build.config import BuildSamplesConfig, ExtractConfig, FitPlanesConfig, McapConfig, SamplingConfig, VerifyConfig
 from rp2build.errors import ConfigError, InputError
 from rp2build.geometry.frames import invert_rigid
 from rp2build.geometry.parallax import apply_homography
@@ -618,3 +618,26 @@ def test_the_ground_height_of_a_car_standing_still_among_moving_cars(tmp_path):
     found = McapDataset(str(tmp_path / "d")).open_segment("training", seg.segment).base_height()
     assert found["base_height_method"] == "lidar_ground" and found["lidar_ground_clouds"] == 3
     assert abs(found["base_height_m"] - ROS2_BASE_HEIGHT_M) < 0.003, found
+
+
+def test_listed_point_cloud_topics_are_merged_in_the_vehicle_frame(lens_builds):
+    path = next((lens_builds["rational_polynomial"]["root"] / "training").glob("*.mcap"))
+    cfg = McapConfig(points_topics=("/lidar/front_left/points", "/lidar/top/points"))
+    seg = McapDataset(str(path), cfg).open_segment("training", path.stem)
+    assert seg.notes()["point_cloud_topics"] == ["/lidar/front_left/points", "/lidar/top/points"]
+    assert seg.lidar_calibration(1).beam_inclinations_rad.shape == (16,)  # the first listed is the main LiDAR
+    auto = McapDataset(str(path)).open_segment("training", path.stem)
+    for f, g in zip(seg.iter_frames(cameras=(1,), lasers=(1,), with_images=False),
+                    auto.iter_frames(cameras=(1,), lasers=(1,), with_images=False), strict=True):  # fmt: skip
+        assert set(np.unique(f.lidar.laser)) == {1, 2} and set(np.unique(g.lidar.laser)) == {1, 2, 3}
+        corner, top = f.lidar.points_vehicle[f.lidar.laser == 1], f.lidar.points_vehicle[f.lidar.laser == 2]
+        # Same points, other tag; the base height comes from the main LiDAR, here another one (measured 1.4 mm).
+        shift = top - g.lidar.points_vehicle[g.lidar.laser == 1]
+        assert np.abs(shift[:, :2]).max() < 1e-9 and np.ptp(shift[:, 2]) < 1e-9 and np.abs(shift[:, 2]).max() < 0.005
+        # Each cloud carried to the vehicle frame: the corner LiDAR's road ahead lies on the TOP LiDAR's road
+        # (a plane fitted to TOP's points there; the car pitches, so not z = 0).
+        box = [pts[(pts[:, 0] > 5) & (pts[:, 0] < 15) & (np.abs(pts[:, 1]) < 2)] for pts in (corner, top)]
+        road = box[1][np.abs(box[1][:, 2] - np.median(box[1][:, 2])) < 0.1]
+        coef = np.linalg.lstsq(np.column_stack([np.ones(len(road)), road[:, :2]]), road[:, 2], rcond=None)[0]
+        res = box[0][:, 2] - np.column_stack([np.ones(len(box[0])), box[0][:, :2]]) @ coef
+        assert box[0].shape[0] > 100 and abs(np.median(res)) < 0.01
