@@ -641,3 +641,14 @@ def test_listed_point_cloud_topics_are_merged_in_the_vehicle_frame(lens_builds):
         coef = np.linalg.lstsq(np.column_stack([np.ones(len(road)), road[:, :2]]), road[:, 2], rcond=None)[0]
         res = box[0][:, 2] - np.column_stack([np.ones(len(box[0])), box[0][:, :2]]) @ coef
         assert box[0].shape[0] > 100 and abs(np.median(res)) < 0.01
+
+
+def test_foxglove_names_the_fisheye_kannala_brandt(tmp_path):
+    (seg,) = run(SynthConfig(out=str(tmp_path / "d"), frames=1, width=64, height=43, moving_cars=0, progress=False,
+                             format="mcap-foxglove", lens="equidistant"))  # fmt: skip
+    recording = McapDataset(str(tmp_path / "d")).open_segment("training", seg.segment)
+    assert recording._calib_versions("/camera/front/camera_info")[0].distortion_model == "kannala_brandt"
+    cal = recording.camera_calibration(1)
+    assert cal.distortion_model == "equidistant" and np.allclose(cal.distortion, [0.05, -0.01, 0.002, -0.0003])
+    with pytest.raises(ConfigError, match="options of the MCAP formats"):
+        run(SynthConfig(out=str(tmp_path / "w"), frames=1, width=64, height=43, progress=False, lens="equidistant"))
