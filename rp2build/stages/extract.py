@@ -287,6 +287,8 @@ def _calibration_dict(cal: CameraCalibration) -> dict[str, Any]:
         "width_px": int(cal.width_px),
         "height_px": int(cal.height_px),
         "rolling_shutter_direction": int(cal.rolling_shutter_direction),
+        # Only for lenses other than plumb_bob (MCAP rational_polynomial, equidistant).
+        **({"distortion_model": cal.distortion_model} if cal.distortion_model != "plumb_bob" else {}),
     }
 
 
@@ -746,6 +748,14 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         features = segment_features(stamps, velocities[feature_camera], stats)
 
         views = {cam: CameraView.of(calibrations[cam], config.visibility_margin_px) for cam in cameras}
+        # A calibration that changes mid-recording (MCAP: a new CameraInfo): each image uses the one in force at
+        # its stamp; ``versions`` holds (from_us, calibration) of each camera that changes.
+        versions: dict[int, list[tuple[int, CameraCalibration]]] = {}
+        if hasattr(segment, "camera_calibration_versions"):
+            versions = {cam: v for cam in cameras if len(v := segment.camera_calibration_versions(cam)) > 1}
+        version_views = {cam: [(t0, CameraView.of(c, config.visibility_margin_px),
+                                np.asarray(c.vehicle_from_cam, dtype=np.float64)) for t0, c in v]
+                         for cam, v in versions.items()}  # fmt: skip
         vehicle_from_cam = {cam: np.asarray(calibrations[cam].vehicle_from_cam, dtype=np.float64) for cam in cameras}
         labelled_set = set(labelled)
         prior_candidates = [t for t in labelled if t in with_lidar]
@@ -785,7 +795,10 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
                     for cam in sorted(cams_here):
                         pose = _pose_or_none(camera_poses[cam].get(t))
                         if pose is not None:
-                            frame_views[cam] = (views[cam], pose, vehicle_from_cam[cam])
+                            view, mount = views[cam], vehicle_from_cam[cam]
+                            if cam in version_views:
+                                _, view, mount = [v for v in version_views[cam] if v[0] <= t][-1]
+                            frame_views[cam] = (view, pose, mount)
                     if lidar is None or n_points == 0:
                         spill.add(t, _KeptLidar(t in labelled_set, np.zeros((0, 3), np.float32),
                                                 np.zeros(0, np.int8), np.zeros(0, np.int8),
@@ -828,6 +841,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         inputs = _input_paths(segment)
         check = projection_check(segment, _check_frames(plan.targets, config.projection_check_frames), cameras,
                                  calibrations, vehicle_poses, camera_poses, timing)  # fmt: skip
+        notes = segment.notes() if hasattr(segment, "notes") else None  # what an MCAP source found out
     finally:
         spill.close()
         segment.close()
@@ -846,6 +860,8 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "input": inputs,
         "features": features.as_dict(),
         "cameras": {str(c): _calibration_dict(cal) for c, cal in sorted(calibrations.items())},
+        **({"camera_versions": {str(c): [{"from_us": int(t0), **_calibration_dict(cal)} for t0, cal in v]
+                                for c, v in sorted(versions.items())}} if versions else {}),  # fmt: skip
         "lidars": {str(k): _lidar_calibration_dict(cal) for k, cal in sorted(lidar_calibrations.items())},
         "sampling_cameras": list(cameras),
         "plan": plan.as_dict(),
@@ -871,6 +887,7 @@ def _extract_segment(dataset: Any, config: ExtractConfig, task: SegmentTask) -> 
         "projection_check": check,
         "provenance": prov.as_dict(),
         "boxes": boxes_info,
+        **({"source": notes} if notes else {}),
     }
     tqdm.write(
         f"rp2build extract: {task.split}/{task.segment}: {len(plan.pairs)} pairs, {len(kept)} LiDAR frames, "

@@ -247,6 +247,10 @@ class Drive:
             rolling_shutter_direction=timing.direction,
         )
 
+    def forget_renderer(self, cam: int) -> None:
+        """Drop camera ``cam``'s renderer (after its rig changed: a new lens or calibration); rebuilt on use."""
+        self._renderers.pop(cam, None)
+
     def render_camera(self, i: int, cam: int) -> np.ndarray:
         """The raw image of frame ``i``, camera ``cam`` as (H, W, 3) uint8 BGR (before JPEG; previews, tests)."""
         rig = self.rigs[cam]
