@@ -53,7 +53,7 @@ from rp2build.config import BuildSamplesConfig, config_as_dict
 from rp2build.errors import InputError, Rp2Error, StageError
 from rp2build.geometry import rolling_shutter as rs
 from rp2build.geometry.camera import Intrinsics, undistort_crop_resize_maps
-from rp2build.geometry.frames import CAM_FROM_OPTICAL, check_rigid, invert_rigid, transform_from_waymo
+from rp2build.geometry.frames import CAM_FROM_OPTICAL, check_rigid, invert_rigid, make_transform, transform_from_waymo
 from rp2build.geometry.ground_truth import (  # noqa: F401  (LidarSpacing, visible_points: part of this stage's API)
     TOP_BEAMS,
     TOP_COLUMNS,
@@ -932,9 +932,11 @@ class _SegmentBuilder:
             # --- end of the rolling-shutter block ------------------------------------------------------------
         }
         # --- schema v2: moving objects (schemas/sample_v2.py) ---------------------------------------------
+        # The boxes are in the true ``world``: the rolling-shutter cameras above are shifted by ``-origin``.
+        shift = make_transform(np.eye(3), origin) if rolling else np.eye(4)
         row.update(self.boxes.columns(t, s, cam_id, pts[gt.index], K, W, Himg,
-                                      pose_t.world_from_vehicle, world_from_optical_t, pose_s.world_from_vehicle,
-                                      world_from_optical_s))  # fmt: skip
+                                      pose_t.world_from_vehicle, shift @ world_from_optical_t,
+                                      pose_s.world_from_vehicle, shift @ world_from_optical_s))  # fmt: skip
         if row["gt_moving"] is not None:
             stats["gt_moving"] += int(row["gt_moving"].sum())
         arrays: dict[str, np.ndarray] = {}

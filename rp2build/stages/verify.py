@@ -49,7 +49,7 @@ import numpy as np
 from rp2build.config import VerifyConfig
 from rp2build.errors import Rp2Error, SchemaError, StageError
 from rp2build.geometry import rolling_shutter as rs
-from rp2build.geometry.camera import Intrinsics, project, unproject
+from rp2build.geometry.camera import PLUMB_BOB, Intrinsics, project, unproject
 from rp2build.geometry.checks import as_camera_matrix
 from rp2build.geometry.frames import check_rigid
 from rp2build.geometry.parallax import apply_homography, depth_height_from_gamma, residual_flow
@@ -296,6 +296,7 @@ def camera_calibrations(out: Path, split: str, segment: str) -> dict[int, Intrin
         out_cams[int(key)] = Intrinsics.from_waymo(
             float(c["f_u_px"]), float(c["f_v_px"]), float(c["c_u_px"]), float(c["c_v_px"]),
             np.asarray(c["distortion"], dtype=np.float64), int(c["width_px"]), int(c["height_px"]),
+            c.get("distortion_model", PLUMB_BOB),
         )  # fmt: skip
     return out_cams
 

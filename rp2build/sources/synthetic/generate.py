@@ -83,7 +83,6 @@ def write_segment(spec: SegmentSpec, root: str | Path, *, overwrite: bool = Fals
     try:
         with writer:
             writer.write_calibrations(drive.rigs, drive.lidar, {c: t.direction for c, t in drive.timings.items()})
-            writer.write_calibrations(drive.rigs, drive.lidar)
             boxes = box_truth_arrays(drive)
             for i in order:
                 frame = drive.frame(i)
