@@ -97,7 +97,12 @@ def test_exported_samples_read_back_into_the_same_images_and_points(out, tmp_pat
         # The road frame: ground-truth road points (|height| < 5 cm) lie at z = their height.
         road = road_from_target(row["plane_normal_target"], row["camera_height_target_m"])
         z = got @ road[2, :3] + road[2, 3]
-        assert np.abs(z - row["gt_height_m"]).max() < 1e-4
+        # Exact for a global shutter; a rolling-shutter point's depth is in the camera at its capture time, its
+        # height from the world plane (GEOMETRY.md), so against the reference plane it is off by a fraction of the
+        # depth (measured max 0.15 % here; GEOMETRY.md: up to ~2 % with real pitch and roll rates).
+        rolling = float(row.get("readout_duration_target_s") or 0.0) > 0.0
+        err = np.abs(z - row["gt_height_m"])
+        assert np.all(err < 1e-4 + (0.005 * row["gt_depth_m"] if rolling else 0.0))
         assert ("road", "target_optical") in transforms
 
 
