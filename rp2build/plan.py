@@ -107,7 +107,9 @@ def strided(count: int, stride: float, phase: float = 0.0) -> list[int]:
     """Indices ``floor((phase + i) * stride)`` for ``i = 0, 1, ...`` below ``count``: one item every ``stride``
     items, uniformly over the sequence (every index when ``stride <= 1``).
 
-    The count is ``ceil(count / stride - phase)``, on average over phases ``count / stride``.
+    The count is ``ceil(count / stride - phase)``, on average over phases ``count / stride``; a sequence that
+    this leaves empty (shorter than one stride, e.g. a short MCAP recording) still gives one item, the one at
+    ``floor(phase * count)``, so that no segment with usable pairs yields nothing.
     """
     if count <= 0:
         return []
@@ -117,7 +119,8 @@ def strided(count: int, stride: float, phase: float = 0.0) -> list[int]:
         raise ShapeError(f"phase: must be in [0, 1), got {phase}")
     n = max(0, math.ceil(count / stride - phase))
     idx = np.floor((phase + np.arange(n)) * stride).astype(np.int64)
-    return sorted({int(i) for i in idx if 0 <= i < count})
+    out = sorted({int(i) for i in idx if 0 <= i < count})
+    return out or [min(count - 1, int(math.floor(phase * count)))]
 
 
 def evenly_spaced(count: int, wanted: int) -> list[int]:

@@ -155,6 +155,8 @@ def test_strided_takes_one_every_stride_from_the_phase():
     assert strided(10, 3.0, 0.5) == [1, 4, 7]  # floor(1.5), floor(4.5), floor(7.5)
     assert strided(10, 2.5) == [0, 2, 5, 7]
     assert strided(5, 1.0) == [0, 1, 2, 3, 4] and strided(0, 3.0) == []
+    # Shorter than one stride (a 12-frame recording at the paper's 12.125): one item all the same, at the phase.
+    assert strided(11, 12.125, 0.95) == [10] and strided(11, 12.125, 0.3) == [3]
     with pytest.raises(ShapeError):
         strided(10, 3.0, 1.0)
     # On average over phases the count is count / stride.
