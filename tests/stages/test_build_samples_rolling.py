@@ -99,9 +99,9 @@ def test_dataset_json_says_which_shutter_model(rolling_out, tmp_path):
     assert ds["schema_version"] == 2
     n = ds["counts"]["samples_total"]
     assert ds["counts"]["shutter_models"] == {"FRONT": {"rolling_shutter:LEFT_TO_RIGHT": n}}
-    assert ds["counts"]["projection_check"] == {"absent": 2}  # the fixtures have no lidar_camera_projection
+    assert ds["counts"]["projection_check"] == {"checked": 2}  # the synthetic fixtures write lidar_camera_projection
     for seg in ds["segments"].values():
-        assert set(seg["shutter"]) == {"FRONT"} and seg["projection_check"]["status"] == "absent"
+        assert set(seg["shutter"]) == {"FRONT"} and seg["projection_check"]["status"] == "checked"
 
 
 def test_rolling_shutter_moves_the_ground_truth(rolling_out, synth_root, tmp_path_factory):
