@@ -153,6 +153,8 @@ def run(config: MakeSplitsConfig) -> int:
         segments[seg] = {"split": split, "scene": scene, "scene_rule": reason, "features": features.as_dict()}
         files = ((extract_done[(split, seg)].get("provenance") or {}).get("inputs") or {}).get("files")
         provenance[seg] = files if files is not None else info.get("input", {})
+        if extract_done[(split, seg)].get("source"):  # what the source found out (MCAP: base height, ...)
+            segments[seg]["source"] = extract_done[(split, seg)]["source"]
 
     manifests: dict[str, list[str]] = {}
     for split, name in MANIFEST_OF_SPLIT.items():

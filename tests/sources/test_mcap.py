@@ -8,6 +8,8 @@ the Waymo frame timestamp) and their clouds are raw sweeps with per-point times.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import re
 import shutil
 from collections.abc import Callable
@@ -24,6 +26,7 @@ from rp2build.config import (
     ExtractConfig,
     FitPlanesConfig,
     MakeSplitsConfig,
+    McapConfig,
     SamplingConfig,
     VerifyConfig,
 )
@@ -286,7 +289,7 @@ def test_an_unknown_schema_names_topic_time_and_schema(drive, family, tmp_path):
 
 @pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
 def test_a_missing_topic_is_named(drive, family):
-    text = error_of(drive[family], family, points_topic="/velodyne_points")
+    text = error_of(drive[family], family, points_topics=("/velodyne_points",))
     assert "topic /velodyne_points (the point cloud topic) is not in the recording (recording from t=" in text
     assert "/lidar/top/points" in text  # the topics it has
 
@@ -305,9 +308,12 @@ def test_a_missing_transform_names_both_frames_and_the_time(drive, tmp_path):
         encode = serialize_dynamic(schema.name, schema.data.decode())[schema.name]
         return schema, channel, encode(msg)
 
-    text = error_of(rewrite(drive[ROS2], tmp_path / "x.mcap", change), ROS2)
+    path = rewrite(drive[ROS2], tmp_path / "x.mcap", change)
+    text = error_of(path, ROS2, points_topics=("/lidar/top/points",))  # a configured topic: its transform is needed
     assert "topic /lidar/top/points at t=1" in text and "cloud frame lidar_top" in text
     assert "no static transform base_footprint <- lidar_top (they are not connected" in text
+    text = error_of(path, ROS2)  # found topics: only those with a transform are read, and here none has one
+    assert "no point cloud topic with a transform to base_footprint" in text and "lidar_top" in text
 
 
 @pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
@@ -323,10 +329,26 @@ def test_frame_conventions_are_checked(drive):
     text = error_of(drive[FOXGLOVE], FOXGLOVE, camera_frames="body")
     assert "camera frame camera_front_optical_frame is not a body frame (REP 103" in text
     assert "looks like an optical frame" in text
-    # base_link is 0.33 m above the road in the ROS 2 recording: the ground check catches a missing height.
-    text = error_of(drive[ROS2], ROS2, base_frame="base_link")
-    assert re.search(r"the road ahead lies at z = -0\.[23]\d m .*base_height_m to about 0\.[23]\d", text), text
-    assert "topic /lidar/top/points at t=1" in text
+
+
+
+def test_the_base_height_is_estimated_and_a_wrong_given_one_is_a_warning(drive, capsys):
+    # base_link is 0.33 m above the road in the ROS 2 recording, on it in the Foxglove one.
+    for family, truth in ((ROS2, ROS2_BASE_HEIGHT_M), (FOXGLOVE, 0.0)):
+        seg = mcap_segment(drive[family], family, base_frame="base_link", base_height_m=None)
+        found = seg.base_height()
+        assert found["base_height_method"] == "lidar_ground" and found["lidar_ground_clouds"] == 6
+        assert abs(found["base_height_m"] - truth) < 0.003, found  # measured: 0.05 mm (ROS 2), 0.24 mm (Foxglove)
+        given = mcap_segment(drive[family], family, base_frame="base_link", base_height_m=truth)
+        assert np.allclose(seg.camera_calibration(1).vehicle_from_cam, given.camera_calibration(1).vehicle_from_cam,
+                           atol=0.003)  # fmt: skip
+    assert capsys.readouterr().err == ""
+    wrong = mcap_segment(drive[ROS2], ROS2, base_frame="base_link", base_height_m=0.0)
+    assert wrong.base_height()["base_height_m"] == 0.0 and wrong.base_height()["base_height_method"] == "given"
+    err = capsys.readouterr().err
+    assert re.search(r"warning: .*the given base_height_m = 0\.000 m of base_link disagrees with the LiDAR ground, "
+                     r"which lies 0\.33\d m below it", err), err  # fmt: skip
+    assert "disagrees" in wrong.notes()["warnings"][0]
 
 
 def test_a_bad_recording_fails_its_segment_in_extract(drive, tmp_path):
@@ -336,7 +358,7 @@ def test_a_bad_recording_fails_its_segment_in_extract(drive, tmp_path):
     out = tmp_path / "out"
     assert extract.run(ExtractConfig(input=str(tmp_path / "in"), out=str(out), mcap=mcap_config(FOXGLOVE))) == 1
     failed = (out / "extract" / "_failed" / "training__bad.json").read_text()
-    assert "camera_front_optical_frame" in failed and "base_link" in failed
+    assert "lidar_top" in failed and "base_link" in failed
 
 
 def test_synth_mcap_is_deterministic_and_skips_complete_segments(tmp_path):
@@ -348,3 +370,303 @@ def test_synth_mcap_is_deterministic_and_skips_complete_segments(tmp_path):
     pa, pb = Path(a.paths["mcap-ros2"]), Path(b.paths["mcap-ros2"])
     assert pa == tmp_path / "a" / "training" / f"{a.segment}.mcap" and Path(a.truth_json).is_file()
     assert pa.read_bytes() == pb.read_bytes() and not a.skipped and again.skipped
+
+
+# --- no config: lenses, several LiDARs, base_link above the road, against the truth ------------------------------
+
+LENS_DRIVE = dict(frames=4, width=320, height=214, moving_cars=0, grade_percent=2.0, seed=11, progress=False,
+                  format="mcap-ros2")  # fmt: skip
+
+
+def mcap_truth_agreement(root: Path, out: Path) -> tuple[int, int, np.ndarray]:
+    """``(GT points off the truth depth by > max(10 cm, 2 %), GT points, |H p_s - p_t| of truth road points)``
+    of every sample of ``out`` (as ``tests/stages/samples_helpers.truth_agreement``; MCAP frames are the FRONT
+    image stamps, so a sample's frame is found by the truth's camera exposure time)."""
+    from rp2build.geometry.plane import plane_in_camera
+    from rp2build.sources.synthetic import load_truth, raycast_depth
+
+    bad_total = total = 0
+    errors = []
+    cols = ["camera", "timestamp_target_us", "timestamp_source_us", "intrinsics", "width", "height", "gt_u_px",
+            "gt_v_px", "gt_depth_m", "homography"]  # fmt: skip
+    for shard in sorted((out / "samples").glob("*/*.parquet")):
+        truth = load_truth(root, shard.parent.name, shard.stem)
+        for row in iter_sample_rows(shard, columns=cols):
+            cam = int(row["camera"])
+            exposure_us = [int(np.floor(t * 1e6 + 1e-3)) for t in truth.camera_pose_timestamp_s(cam)]
+            i = exposure_us.index(int(row["timestamp_target_us"]))
+            j = exposure_us.index(int(row["timestamp_source_us"]))
+            K = np.asarray(row["intrinsics"]).reshape(3, 3)
+            W, H = int(row["width"]), int(row["height"])
+            wfo_t, wfo_s = truth.world_from_optical(i, cam), truth.world_from_optical(j, cam)
+            depth = raycast_depth(truth, invert_rigid(wfo_t), K, W, H, time_s=truth.camera_pose_timestamp_s(cam)[i])
+            want = depth[np.rint(row["gt_v_px"]).astype(int), np.rint(row["gt_u_px"]).astype(int)]
+            bad = ~(np.abs(row["gt_depth_m"] - want) <= np.maximum(0.1, 0.02 * want))
+            bad_total += int(bad.sum())
+            total += bad.size
+            plane_s = plane_in_camera(truth.plane(j), invert_rigid(wfo_s))
+            vv, uu = np.mgrid[0:H:2, 0:W:2]
+            p_s = np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64)
+            rays = np.column_stack([p_s, np.ones(len(p_s))]) @ np.linalg.inv(K).T
+            den = rays @ plane_s.normal
+            hit = den > plane_s.height_m / 80.0
+            X_s = rays[hit] * (plane_s.height_m / den[hit])[:, None]
+            X_t = (X_s @ wfo_s[:3, :3].T + wfo_s[:3, 3] - wfo_t[:3, 3]) @ wfo_t[:3, :3]
+            p_t = X_t[:, :2] / X_t[:, 2:3] @ np.diag([K[0, 0], K[1, 1]]) + K[:2, 2]
+            seen = (X_t[:, 2] > 0) & (p_t[:, 0] > -0.5) & (p_t[:, 0] < W - 0.5) & (p_t[:, 1] > -0.5) & (
+                p_t[:, 1] < H - 0.5)  # fmt: skip
+            errors.append(np.linalg.norm(apply_homography(row["homography"].reshape(3, 3), p_s[hit][seen])
+                                         - p_t[seen], axis=1))  # fmt: skip
+    return bad_total, total, np.concatenate(errors)
+
+
+def image_offsets_px(spec, out: Path) -> np.ndarray:
+    """Local shifts (px) between each sample's stored target image and the same view rendered directly through
+    a pinhole camera with the stored K: (N, 2) over a grid of patches of every sample (phase correlation)."""
+    import cv2
+
+    from rp2build.sources.synthetic import Drive
+    from rp2build.sources.synthetic.optics import CameraModel
+    from rp2build.sources.synthetic.render import CameraRenderer
+
+    drive = Drive(spec)
+    shifts = []
+    for shard in sorted((out / "samples").glob("*/*.parquet")):
+        for row in iter_sample_rows(shard, columns=["timestamp_target_us", "intrinsics", "width", "height",
+                                                    "image_target"]):  # fmt: skip
+            W, H = int(row["width"]), int(row["height"])
+            K = row["intrinsics"].reshape(3, 3)  # pixel-centre convention; the generator's model is edge-origin
+            pinhole = CameraModel(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, np.zeros(5), W, H)
+            rig = dataclasses.replace(drive.rigs[1], f_u_px=K[0, 0], f_v_px=K[1, 1], c_u_px=K[0, 2] + 0.5,
+                                      c_v_px=K[1, 2] + 0.5, distortion=np.zeros(5), model=pinhole)  # fmt: skip
+            i = next(k for k in range(spec.frames) if drive.camera_time_us(k, 1) == row["timestamp_target_us"])
+            tau = drive.tau_s(drive.camera_time_us(i, 1))
+            ref = CameraRenderer(rig, drive.world, drive.caster, drive._noise, drive.lighting).render(
+                drive.ego.local_from_body(tau)[0], None, np.random.default_rng(0))
+            got = cv2.imdecode(np.frombuffer(row["image_target"], np.uint8), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+            ref = cv2.cvtColor(ref, cv2.COLOR_BGR2GRAY).astype(np.float32)
+            win = cv2.createHanningWindow((64, 64), cv2.CV_32F)
+            for y in range(H // 2, H - 64, 32):  # the road and what stands on it (textured)
+                for x in range(0, W - 63, 32):
+                    (dx, dy), _ = cv2.phaseCorrelate(ref[y:y + 64, x:x + 64], got[y:y + 64, x:x + 64], win)
+                    shifts.append((dx, dy))
+    return np.array(shifts)
+
+
+@pytest.fixture(scope="module")
+def lens_builds(tmp_path_factory) -> dict[str, dict[str, Any]]:
+    from rp2build.sources.synthetic import resolve_segments
+
+    out = {}
+    for lens, corners in (("plumb_bob", 0), ("rational_polynomial", 2), ("equidistant", 1)):
+        root = tmp_path_factory.mktemp(f"lens_{lens}")
+        config = SynthConfig(out=str(root / "d"), lens=lens, corner_lidars=corners, **LENS_DRIVE)
+        (seg,) = run(config)
+        build = root / "o"
+        # No [extract.mcap] table: base_link (0.33 m above the road) and the point cloud topics are found.
+        assert extract.run(ExtractConfig(input=str(root / "d"), out=str(build), sampling=EVERY_PAIR)) == 0
+        assert fit_planes.run(FitPlanesConfig(out=str(build))) == 0
+        assert build_samples.run(BuildSamplesConfig(out=str(build), crop=CROP, resize=RESIZE)) == 0
+        assert make_splits.run(MakeSplitsConfig(out=str(build))) == 0  # verify needs dataset.json and the manifests
+        out[lens] = {"root": root / "d", "out": build, "spec": resolve_segments(config)[0], "segment": seg.segment,
+                     "corners": corners}  # fmt: skip
+    return out
+
+
+def test_lenses_and_corner_lidars_build_with_defaults_and_agree_with_the_truth(lens_builds):
+    figures = {}
+    for lens, b in lens_builds.items():
+        marker = json.loads((b["out"] / "extract" / "training" / b["segment"] / "_DONE.json").read_text())
+        source = marker["source"]
+        assert source["base_height_method"] == "lidar_ground"
+        assert abs(source["base_height_m"] - ROS2_BASE_HEIGHT_M) < 0.01, source  # the done-when: within 1 cm
+        assert len(source["point_cloud_topics"]) == 1 + b["corners"]
+        assert source["point_cloud_topics"][0] == "/lidar/top/points"  # the densest is the main LiDAR
+        seg_json = json.loads((b["out"] / "extract" / "training" / b["segment"] / "segment.json").read_text())
+        assert seg_json["cameras"]["1"].get("distortion_model", "plumb_bob") == lens
+        bad, total, h_err = mcap_truth_agreement(b["root"], b["out"])
+        shifts = image_offsets_px(b["spec"], b["out"])
+        bias = float(np.abs(np.median(shifts, axis=0)).max())  # a lens undone wrongly shifts the image
+        figures[lens] = (bad / total, float(np.percentile(h_err, 95)), bias,
+                         float(np.percentile(np.abs(shifts), 95)), source["base_height_m"] - ROS2_BASE_HEIGHT_M)
+        # The data checks are left to the drive fixture's builds: this 4-frame scene trips the LiDAR depth-edge
+        # check (best shift 0.159 m, tolerance 0.12 m) in the Waymo format of the same drive too, while the
+        # GT-vs-truth and image-vs-pinhole-render figures here show the geometry and image right.
+        assert verify.run(VerifyConfig(out=str(b["out"]), check_data=False)) == 0
+    print("\nlens: GT off truth, H p95 px, image shift |median| / p95 |shift| px, base height error m")
+    for lens, f in figures.items():
+        print(f"{lens:20s} {f[0]:.3%} {f[1]:.4f} {f[2]:.3f} {f[3]:.3f} {f[4]:+.5f}")
+    ref = figures["plumb_bob"]
+    for lens in ("rational_polynomial", "equidistant"):
+        gt, h95, bias, shift95, _ = figures[lens]
+        assert gt <= ref[0] + 0.005 and h95 <= ref[1] + 0.01  # as closely as the plumb_bob drive
+        # The image itself: no shift against the pinhole view (measured |median| 0.03-0.06 px, patch noise of
+        # 64 px phase correlation at 320 px; a lens read as plumb_bob is off by pixels), a little more spread (a
+        # barrel lens samples the periphery more coarsely).
+        assert bias < 0.15 and shift95 < 2.0 * ref[3] + 0.1
+
+
+def test_a_calibration_that_changes_mid_recording_is_used_from_its_stamp(tmp_path):
+    from rp2build.sources.synthetic import resolve_segments
+
+    config = SynthConfig(out=str(tmp_path / "d"), recalibrate_at=2, **LENS_DRIVE)
+    (seg,) = run(config)
+    spec = resolve_segments(config)[0]
+    ds = McapDataset(str(tmp_path / "d"))
+    recording = ds.open_segment("training", seg.segment)
+    (t0, first), (t1, second) = recording.camera_calibration_versions(1)
+    stamps = recording.frame_timestamps()
+    assert t0 == 0 and t1 == stamps[2]  # the new CameraInfo comes with the image of frame 2
+    assert second.f_u_px == pytest.approx(first.f_u_px * 1.04) and second.c_u_px == pytest.approx(first.c_u_px + 3)
+    assert recording.camera_calibration_at(1, stamps[1]) is first
+    assert recording.camera_calibration_at(1, stamps[3]) is second
+    out = tmp_path / "o"
+    assert cli.main(["run", "--input", str(tmp_path / "d"), "--out", str(out), "--config",
+                     str(write_pipeline(tmp_path))]) == 0  # fmt: skip
+    dataset = json.loads((out / "dataset.json").read_text())
+    source = dataset["segments"][seg.segment]["source"]
+    assert source["calibration_changes"] == {"1": 1} and source["base_height_method"] == "lidar_ground"
+    # Pairs (1, 0) and (3, 2) use one calibration each; (2, 1) spans the change and is counted.
+    assert dataset["segments"][seg.segment]["skipped"] == {"calibration_change": 1}
+    rows = [r for s in sorted((out / "samples").glob("*/*.parquet"))
+            for r in iter_sample_rows(s, columns=["timestamp_target_us", "intrinsics"])]  # fmt: skip
+    assert [r["timestamp_target_us"] for r in rows] == [stamps[1], stamps[3]]
+    assert rows[1]["intrinsics"][0] == pytest.approx(rows[0]["intrinsics"][0] * 1.04)
+    shifts = image_offsets_px(spec, out)  # each stored image matches the pinhole view of its own K
+    assert np.abs(np.median(shifts, axis=0)).max() < 0.15 and np.percentile(np.abs(shifts), 95) < 0.7
+    # Data checks off: the LENS_DRIVE scene trips the LiDAR depth-edge check in any format (see the lens test).
+    assert verify.run(VerifyConfig(out=str(out), check_data=False)) == 0
+
+
+def write_pipeline(tmp_path: Path) -> Path:
+    """The packaged pipeline with only the image geometry of the tiny drives (no [extract.mcap] table)."""
+    path = tmp_path / "tiny.toml"
+    path.write_text("[sampling]\npairs_training = 0\npairs_validation = 0\n\n"
+                    f"[build_samples]\ncrop = {list(CROP)}\nresize = {list(RESIZE)}\n")  # fmt: skip
+    return path
+
+
+def test_a_recording_without_footer_is_read_as_far_as_it_is_whole_and_a_broken_one_fails_alone(drive, tmp_path,
+                                                                                                 capfd):  # fmt: skip
+    folder = tmp_path / "in" / "training"
+    folder.mkdir(parents=True)
+    data = drive[ROS2].read_bytes()
+    (folder / "cut.mcap").write_bytes(data[:-300])  # a recorder killed before its footer
+    (folder / "half.mcap").write_bytes(data[: len(data) // 2])  # ... or half-way through
+    (folder / "good.mcap").write_bytes(data)
+    (folder / "noise.mcap").write_bytes(np.random.default_rng(0).bytes(5000))
+    out = tmp_path / "out"
+    assert extract.run(ExtractConfig(input=str(tmp_path / "in"), out=str(out), mcap=mcap_config(ROS2),
+                                     sampling=EVERY_PAIR)) == 1  # fmt: skip
+    err = capfd.readouterr().err
+    assert re.search(r"warning: cut \(.*cut\.mcap\): the MCAP file has no footer .*: read \d+ messages as far as its "
+                     r"records are whole; the last \d+ bytes", err), err  # fmt: skip
+    markers = {n: json.loads((out / "extract" / "training" / n / "_DONE.json").read_text())
+               for n in ("cut", "half", "good")}  # fmt: skip
+    assert markers["cut"]["pairs"] == markers["good"]["pairs"] == 5 and 0 < markers["half"]["pairs"] < 5
+    lost = markers["cut"]["source"]["truncated"]  # 300 bytes of the summary and footer: no message lost
+    assert lost["bytes"] == len(data) - 300 and 0 < lost["bytes_lost"] < 300 and lost["torn"]["record"] == "other"
+    half = markers["half"]["source"]["truncated"]  # half-way: the torn chunk's messages are lost, with their times
+    assert half["torn"]["record"] == "chunk" and half["bytes_lost"] > 0
+    assert re.search(r"warning: half .*a torn chunk: its messages, logged from t=\d+\.\d+ s to t=\d+\.\d+ s, are lost",
+                     err), err  # fmt: skip
+    assert "truncated" not in markers["good"]["source"]
+    failed = json.loads((out / "extract" / "_failed" / "training__noise.json").read_text())
+    assert failed["type"] == "InputError" and "noise.mcap" in failed["error"] and "cannot read" in failed["error"]
+
+
+def test_a_camera_readout_in_the_pipeline_file_makes_it_rolling_shutter(drive):
+    ref = {f.timestamp_us + FRONT_OFFSET_US: f.cameras[1] for f in waymo_segment(drive).iter_frames(
+        cameras=(1,), lasers=(), with_images=False, with_lidar=False)}  # fmt: skip
+    glob = mcap_segment(drive[ROS2], ROS2)
+    assert glob.camera_calibration(1).rolling_shutter_direction == 5  # default: a global shutter
+    seg = mcap_segment(drive[ROS2], ROS2, readout_s=(0.0305,), readout_directions=("top_to_bottom",))
+    assert seg.camera_calibration(1).rolling_shutter_direction == 1  # Waymo TOP_TO_BOTTOM
+    for g, f in zip(glob.iter_frames(cameras=(1,), lasers=(), with_images=False, with_lidar=False),
+                    seg.iter_frames(cameras=(1,), lasers=(), with_images=False, with_lidar=False), strict=True):
+        a, b = g.cameras[1], f.cameras[1]
+        assert a.readout_done_time_s == a.trigger_time_s == a.pose_timestamp_s and a.shutter_s == 0.0
+        # The stamp is when the first row is read: trigger = stamp, readout_done = trigger + readout.
+        assert b.trigger_time_s == b.pose_timestamp_s == a.pose_timestamp_s and b.shutter_s == 0.0
+        assert b.readout_done_time_s - b.trigger_time_s == pytest.approx(0.0305, abs=5e-7)  # epoch seconds: float64
+        # Angular velocity from the pose track (vehicle axes); the synthetic truth's rate has the same size.
+        want = ref[g.timestamp_us].angular_velocity_radps
+        assert np.linalg.norm(b.angular_velocity_radps) == pytest.approx(np.linalg.norm(want), abs=2e-3)
+        assert b.angular_velocity_radps[2] == pytest.approx(want[2], abs=2e-3)
+    for bad, match in (({"readout_s": (0.03, 0.03)}, "one per camera"),
+                       ({"readout_s": (0.03,), "readout_directions": ("sideways",)}, "is not one of"),
+                       ({"readout_s": (-0.01,)}, r"must be in \[0, 1\)")):  # fmt: skip
+        with pytest.raises(ConfigError, match=match):
+            McapDataset(str(drive[ROS2]), mcap_config(ROS2, **bad))
+
+
+@pytest.mark.parametrize("family", [FOXGLOVE, ROS2])
+def test_an_unknown_distortion_model_names_topic_and_model(drive, family, tmp_path):
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    if family == ROS2:
+        from mcap_ros2.decoder import DecoderFactory
+
+        decode = DecoderFactory()
+
+        def change(schema, channel, message):
+            if not channel.topic.endswith("camera_info"):
+                return keep(schema, channel, message)
+            msg = decode.decoder_for(channel.message_encoding, schema)(message.data)
+            msg.distortion_model = "double_sphere"
+            return schema, channel, serialize_dynamic(schema.name, schema.data.decode())[schema.name](msg)
+    else:
+        from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+        def change(schema, channel, message):
+            if not channel.topic.endswith("camera_info"):
+                return keep(schema, channel, message)
+            msg = CameraCalibration.FromString(message.data)
+            msg.distortion_model = "double_sphere"
+            return schema, channel, msg.SerializeToString()
+
+    text = error_of(rewrite(drive[family], tmp_path / "x.mcap", change), family)
+    assert "camera FRONT (1), /camera/front/camera_info at t=1" in text
+    assert "distortion model 'double_sphere' is not supported (one of equidistant, fisheye" in text
+
+
+def test_the_ground_height_of_a_car_standing_still_among_moving_cars(tmp_path):
+    (seg,) = run(SynthConfig(out=str(tmp_path / "d"), frames=3, width=64, height=43, speed_mps=0.0, moving_cars=3,
+                             seed=5, progress=False, format="mcap-ros2"))  # fmt: skip
+    found = McapDataset(str(tmp_path / "d")).open_segment("training", seg.segment).base_height()
+    assert found["base_height_method"] == "lidar_ground" and found["lidar_ground_clouds"] == 3
+    assert abs(found["base_height_m"] - ROS2_BASE_HEIGHT_M) < 0.003, found
+
+
+def test_listed_point_cloud_topics_are_merged_in_the_vehicle_frame(lens_builds):
+    path = next((lens_builds["rational_polynomial"]["root"] / "training").glob("*.mcap"))
+    cfg = McapConfig(points_topics=("/lidar/front_left/points", "/lidar/top/points"))
+    seg = McapDataset(str(path), cfg).open_segment("training", path.stem)
+    assert seg.notes()["point_cloud_topics"] == ["/lidar/front_left/points", "/lidar/top/points"]
+    assert seg.lidar_calibration(1).beam_inclinations_rad.shape == (16,)  # the first listed is the main LiDAR
+    auto = McapDataset(str(path)).open_segment("training", path.stem)
+    for f, g in zip(seg.iter_frames(cameras=(1,), lasers=(1,), with_images=False),
+                    auto.iter_frames(cameras=(1,), lasers=(1,), with_images=False), strict=True):  # fmt: skip
+        assert set(np.unique(f.lidar.laser)) == {1, 2} and set(np.unique(g.lidar.laser)) == {1, 2, 3}
+        corner, top = f.lidar.points_vehicle[f.lidar.laser == 1], f.lidar.points_vehicle[f.lidar.laser == 2]
+        # Same points, other tag; the base height comes from the main LiDAR, here another one (measured 1.4 mm).
+        shift = top - g.lidar.points_vehicle[g.lidar.laser == 1]
+        assert np.abs(shift[:, :2]).max() < 1e-9 and np.ptp(shift[:, 2]) < 1e-9 and np.abs(shift[:, 2]).max() < 0.005
+        # Each cloud carried to the vehicle frame: the corner LiDAR's road ahead lies on the TOP LiDAR's road
+        # (a plane fitted to TOP's points there; the car pitches, so not z = 0).
+        box = [pts[(pts[:, 0] > 5) & (pts[:, 0] < 15) & (np.abs(pts[:, 1]) < 2)] for pts in (corner, top)]
+        road = box[1][np.abs(box[1][:, 2] - np.median(box[1][:, 2])) < 0.1]
+        coef = np.linalg.lstsq(np.column_stack([np.ones(len(road)), road[:, :2]]), road[:, 2], rcond=None)[0]
+        res = box[0][:, 2] - np.column_stack([np.ones(len(box[0])), box[0][:, :2]]) @ coef
+        assert box[0].shape[0] > 100 and abs(np.median(res)) < 0.01
+
+
+def test_foxglove_names_the_fisheye_kannala_brandt(tmp_path):
+    (seg,) = run(SynthConfig(out=str(tmp_path / "d"), frames=1, width=64, height=43, moving_cars=0, progress=False,
+                             format="mcap-foxglove", lens="equidistant"))  # fmt: skip
+    recording = McapDataset(str(tmp_path / "d")).open_segment("training", seg.segment)
+    assert recording._calib_versions("/camera/front/camera_info")[0].distortion_model == "kannala_brandt"
+    cal = recording.camera_calibration(1)
+    assert cal.distortion_model == "equidistant" and np.allclose(cal.distortion, [0.05, -0.01, 0.002, -0.0003])
+    with pytest.raises(ConfigError, match="options of the MCAP formats"):
+        run(SynthConfig(out=str(tmp_path / "w"), frames=1, width=64, height=43, progress=False, lens="equidistant"))

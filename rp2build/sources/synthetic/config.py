@@ -85,6 +85,15 @@ class SynthConfig:
         metadata={"help": "render FRONT as a global shutter (every pixel at pose_timestamp) instead of the real "
                           "rolling shutter (LEFT_TO_RIGHT, 43.95 ms readout)"},
     )  # fmt: skip
+    lens: Literal["plumb_bob", "rational_polynomial", "equidistant"] = field(
+        default="plumb_bob", metadata={"help": "MCAP formats: every camera's lens model (equidistant: OpenCV fisheye)"}
+    )
+    corner_lidars: int = field(
+        default=0, metadata={"help": "MCAP formats: extra 16-beam LiDAR topics at the front bumper corners (0-2)"}
+    )
+    recalibrate_at: int = field(
+        default=0, metadata={"help": "MCAP formats: from this frame on, a new camera calibration (0: never)"}
+    )
     overwrite: bool = field(default=False, metadata={"help": "rewrite segments that are already complete"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 

@@ -28,6 +28,7 @@ Conventions:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -44,15 +45,38 @@ def cam_from_optical() -> np.ndarray:
     return out
 
 
+#: Lens models of :class:`CameraModel` (ROS ``CameraInfo.distortion_model`` names) and their coefficient counts.
+PLUMB_BOB, RATIONAL_POLYNOMIAL, EQUIDISTANT = "plumb_bob", "rational_polynomial", "equidistant"
+LENS_COEFFICIENTS: dict[str, int] = {PLUMB_BOB: 5, RATIONAL_POLYNOMIAL: 8, EQUIDISTANT: 4}
+
+
+def lens_of_coefficients(distortion: np.ndarray) -> str:
+    """The lens model of a coefficient vector, by its length (5, 8 or 4)."""
+    n = int(np.size(distortion))
+    for lens, count in LENS_COEFFICIENTS.items():
+        if count == n:
+            return lens
+    raise ValueError(f"no lens model has {n} distortion coefficients (5, 8 or 4)")
+
+
 @dataclass(frozen=True)
 class CameraModel:
-    """A Waymo camera (OpenCV distortion), edge-origin pixels.
+    """A camera with an OpenCV lens model, edge-origin pixels.
+
+    Lens models (``lens``; the formulas written out here, not the reader's):
+
+    - ``plumb_bob`` (Waymo's): ``[k1, k2, p1, p2, k3]`` as in the module docstring;
+    - ``rational_polynomial``: ``[k1, k2, p1, p2, k3, k4, k5, k6]``, radial factor
+      ``(1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶)``, the same tangential terms;
+    - ``equidistant`` (OpenCV fisheye): ``[k1, k2, k3, k4]``, ``θ = atan(r)``,
+      ``θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸)``, distorted ``(x, y) θ_d / r``.
 
     Attributes:
         f_u_px, f_v_px: focal lengths, pixels.
         c_u_px, c_v_px: principal point, edge origin.
-        distortion: (5,) float64 ``[k1, k2, p1, p2, k3]``.
+        distortion: float64 coefficients of ``lens`` ((5,) ``[k1, k2, p1, p2, k3]`` for ``plumb_bob``).
         width_px, height_px: raw image size.
+        lens: the lens model (:data:`LENS_COEFFICIENTS`).
     """
 
     f_u_px: float
@@ -62,6 +86,12 @@ class CameraModel:
     distortion: np.ndarray
     width_px: int
     height_px: int
+    lens: str = PLUMB_BOB
+
+    def __post_init__(self) -> None:
+        if LENS_COEFFICIENTS.get(self.lens) != int(np.size(self.distortion)):
+            raise ValueError(f"lens {self.lens!r} takes {LENS_COEFFICIENTS.get(self.lens)} distortion coefficients, "
+                             f"got {np.size(self.distortion)}")  # fmt: skip
 
     @property
     def K_centre(self) -> np.ndarray:
@@ -71,13 +101,64 @@ class CameraModel:
 
     def distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distorted normalised coordinates of undistorted ones (any shape, float64)."""
-        k1, k2, p1, p2, k3 = (float(v) for v in self.distortion)
+        d = [float(v) for v in self.distortion]
         r2 = x * x + y * y
+        if self.lens == EQUIDISTANT:
+            r = np.sqrt(r2)
+            th = np.arctan(r)
+            th2 = th * th
+            thd = th * (1.0 + th2 * (d[0] + th2 * (d[1] + th2 * (d[2] + th2 * d[3]))))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                s = np.where(r > 1e-12, thd / np.where(r > 1e-12, r, 1.0), 1.0)
+            return x * s, y * s
+        k1, k2, p1, p2, k3 = d[:5]
         g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        if self.lens == RATIONAL_POLYNOMIAL:
+            g = g / (1.0 + r2 * (d[5] + r2 * (d[6] + r2 * d[7])))
         return x * g + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x), y * g + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
 
     def undistort(self, xd: np.ndarray, yd: np.ndarray, iterations: int = 30) -> tuple[np.ndarray, np.ndarray]:
-        """Invert :meth:`distort` by Newton's method (analytic Jacobian); NaN where it does not converge."""
+        """Invert :meth:`distort`; NaN where it does not converge. ``plumb_bob``: Newton's method (analytic
+        Jacobian); ``rational_polynomial``: Gauss-Newton with a central-difference Jacobian; ``equidistant``:
+        ``θ`` from ``θ_d`` by bisection on ``[0, π/2)``, then ``r = tan θ``."""
+        if self.lens == PLUMB_BOB:
+            return self._undistort_plumb_bob(xd, yd, iterations)
+        xd, yd = np.asarray(xd, np.float64), np.asarray(yd, np.float64)
+        if self.lens == EQUIDISTANT:
+            d = [float(v) for v in self.distortion]
+            thd = np.hypot(xd, yd)
+            lo, hi = np.zeros_like(thd), np.full_like(thd, 0.5 * np.pi - 1e-9)
+            for _ in range(64):
+                mid = 0.5 * (lo + hi)
+                m2 = mid * mid
+                f = mid * (1.0 + m2 * (d[0] + m2 * (d[1] + m2 * (d[2] + m2 * d[3]))))
+                lo, hi = np.where(f < thd, mid, lo), np.where(f < thd, hi, mid)
+            th = 0.5 * (lo + hi)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                s = np.where(thd > 1e-12, np.tan(th) / np.where(thd > 1e-12, thd, 1.0), 1.0)
+            x, y = xd * s, yd * s
+        else:
+            x, y = xd.copy(), yd.copy()
+            eps = 1e-7
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                for _ in range(iterations):
+                    fx, fy = self.distort(x, y)
+                    ex, ey = fx - xd, fy - yd
+                    ax, ay = self.distort(x + eps, y)
+                    bx, by = self.distort(x - eps, y)
+                    a, c = (ax - bx) / (2 * eps), (ay - by) / (2 * eps)  # d(fx, fy)/dx
+                    ax, ay = self.distort(x, y + eps)
+                    bx, by = self.distort(x, y - eps)
+                    b, d_ = (ax - bx) / (2 * eps), (ay - by) / (2 * eps)  # d(fx, fy)/dy
+                    det = a * d_ - b * c
+                    x = x - (d_ * ex - b * ey) / det
+                    y = y - (a * ey - c * ex) / det
+        with np.errstate(invalid="ignore"):
+            fx, fy = self.distort(x, y)
+            bad = ~((np.abs(fx - xd) < 1e-10) & (np.abs(fy - yd) < 1e-10))
+        return np.where(bad, np.nan, x), np.where(bad, np.nan, y)
+
+    def _undistort_plumb_bob(self, xd: np.ndarray, yd: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
         k1, k2, p1, p2, k3 = (float(v) for v in self.distortion)
         x, y = np.array(xd, np.float64), np.array(yd, np.float64)
         for _ in range(iterations):
@@ -117,12 +198,19 @@ class CameraModel:
         xd, yd = self.distort(xn, yn)
         return self.f_u_px * xd + self.c_u_px, self.f_v_px * yd + self.c_v_px, z
 
-    @property
+    @cached_property
     def fold_r2(self) -> float:
         """Squared normalised radius where the radial distortion folds back (``d(r g)/dr = 0``); inf if never.
 
         Points beyond it would land on the image again by the polynomial alone: :meth:`project` rejects them.
+        ``plumb_bob``: the smallest positive root of ``1 + 3 k1 s + 5 k2 s² + 7 k3 s³`` (``s = r²``); the other
+        lenses: the first radius where the distorted radius stops growing, on a fine grid of ``r`` in (0, 100].
         """
+        if self.lens != PLUMB_BOB:
+            r = np.geomspace(1e-4, 100.0, 20_001)
+            rd, _ = self.distort(r, np.zeros_like(r))
+            falls = np.flatnonzero(~(np.diff(rd) > 0))
+            return float(r[falls[0]] ** 2) if falls.size else float("inf")
         k1, k2, _, _, k3 = (float(v) for v in self.distortion)
         roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if (k1, k2, k3) != (0.0, 0.0, 0.0) else []
         real = [r.real for r in np.atleast_1d(roots) if abs(r.imag) < 1e-12 and r.real > 0]

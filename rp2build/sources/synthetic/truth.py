@@ -8,7 +8,8 @@ The ``.npz`` holds (float64 unless said; F frames):
   ``camera_NAME_pose_timestamp_s`` (F,) (the image's ``pose.transform`` and ``pose_timestamp``),
   ``camera_NAME_vehicle_from_cam`` (4, 4), ``camera_NAME_K`` (3, 3) (pixel-centre convention of the
   undistorted image), ``camera_NAME_intrinsic`` (4,) ``f_u, f_v, c_u, c_v`` (Waymo edge convention),
-  ``camera_NAME_distortion`` (5,), ``camera_NAME_size_px`` (2,) int64 (width, height),
+  ``camera_NAME_distortion`` (5,) (8 or 4: an MCAP drive's other lens), ``camera_NAME_size_px`` (2,) int64 (width,
+  height),
   ``camera_NAME_timing`` (5,) ``direction, shutter, trigger, readout, pose`` (direction a Waymo
   RollingShutterReadOutDirection; times in seconds after the frame timestamp: FRONT rolling shutter
   ``2, 0.00256, 0.027, 0.04395, 0.0524``), ``camera_NAME_linear_velocity_mps`` (F, 3) (``world`` axes) and
@@ -61,6 +62,7 @@ from rp2build.sources.synthetic.optics import (
     CameraModel,
     ShutterTiming,
     cam_from_optical,
+    lens_of_coefficients,
     stored_from_undistorted,
 )
 from rp2build.sources.synthetic.raycast import Caster
@@ -143,7 +145,8 @@ class SegmentTruth:
         name = CAMERA_NAMES[camera]
         f_u, f_v, c_u, c_v = (float(v) for v in self.arrays[f"camera_{name}_intrinsic"])
         w, h = (int(v) for v in self.arrays[f"camera_{name}_size_px"])
-        return CameraModel(f_u, f_v, c_u, c_v, self.arrays[f"camera_{name}_distortion"].astype(np.float64), w, h)
+        dist = self.arrays[f"camera_{name}_distortion"].astype(np.float64)
+        return CameraModel(f_u, f_v, c_u, c_v, dist, w, h, lens_of_coefficients(dist))
 
     def camera_timing(self, camera: int = 1) -> ShutterTiming:
         """The shutter timing of camera ``camera`` (seconds after the frame timestamp)."""
