@@ -22,7 +22,7 @@ help:
 	@echo "make test      set up .venv if missing, run the test suite"
 	@echo "make lint      ruff check"
 	@echo "make check-shards  train RPANet and GammaNet on the mini dataset, evaluate against the baselines (minutes)"
-	@echo "make accuracy  build a 20 m/s rolling-shutter synthetic drive twice (shutter auto / global), print the"
+	@echo "make accuracy  build 20 m/s rolling-shutter synthetic drives (default body motion, rigid body) with shutter auto / global, print the"
 	@echo "               table of both builds against the exact truth (rp2build accuracy; ~2-3 min)"
 	@echo "make bench     time the build of full-resolution synthetic segments against the codec floor"
 	@echo "make clean     remove build outputs; make distclean also removes .venv"
@@ -46,7 +46,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --disable-pip-version-check -e '.[$(EXTRAS)]'
 	@touch $(STAMP)
 
-$(MINI_INPUT)/_DONE.json: $(STAMP) $(wildcard rp2build/sources/synthetic/*.py)
+$(MINI_INPUT)/_DONE.json: $(STAMP) $(wildcard rp2build/synthetic/*.py)
 	rm -rf $(MINI_INPUT)
 	$(BIN)/rp2build synth --preset mini --out $(MINI_INPUT)
 	@echo '{}' > $@

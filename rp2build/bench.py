@@ -234,8 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.input:
         data = Path(args.input)
     else:
-        from rp2build.sources.synthetic import SynthConfig
-        from rp2build.sources.synthetic import run as synth
+        from rp2build.synthetic import SynthConfig
+        from rp2build.synthetic import run as synth
 
         data = root / "waymo_v2"
         t0 = time.perf_counter()

@@ -35,14 +35,14 @@ class Command:
 COMMANDS: dict[str, Command] = {
     "synth": Command(
         "write a synthetic drive in the exact Waymo v2 layout (with its truth), for tests and demos",
-        "rp2build.sources.synthetic:SynthConfig",
-        "rp2build.sources.synthetic:run",
+        "rp2build.synthetic:SynthConfig",
+        "rp2build.synthetic:run",
         needs=("open3d", "synth"),
     ),
     "accuracy": Command(
         "builds of a synthetic drive against its exact truth: GT pixels and depth, warp, homography, planes (table)",
-        "rp2build.sources.synthetic.accuracy:AccuracyConfig",
-        "rp2build.sources.synthetic.accuracy:run",
+        "rp2build.synthetic.accuracy:AccuracyConfig",
+        "rp2build.synthetic.accuracy:run",
     ),
     "extract": Command(
         "per segment: poses, calibration, the JPEGs of the planned pairs, LiDAR points, stats",

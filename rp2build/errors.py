@@ -19,7 +19,7 @@ class ConfigError(Rp2Error):
 
 
 class SchemaError(Rp2Error):
-    """A table does not match the data contract in ``schemas/``."""
+    """A table does not match the data contract in ``rp2build/schemas/``."""
 
 
 class InputError(Rp2Error):

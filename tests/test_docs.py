@@ -31,10 +31,7 @@ def test_no_page_points_outside_the_checkout():
 def test_the_sample_page_names_every_column():
     text = (REPO / "docs" / "samples.md").read_text(encoding="utf-8")
     named = set(re.findall(r"`([a-z_0-9]+)`", text))
-    try:
-        schemas = importlib.import_module("rp2build.schemas")
-    except ImportError:  # the schema package still at the top level
-        schemas = importlib.import_module("schemas")
+    schemas = importlib.import_module("rp2build.schemas")
     columns = set()
     for name in dir(schemas):
         value = getattr(schemas, name)

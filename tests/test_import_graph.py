@@ -13,11 +13,11 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-PACKAGES = ("rp2build", "schemas")
+PACKAGES = ("rp2build",)
 #: Cycles known at the time of writing, each to be removed by its owner (issue #14); the test fails when one of
 #: them is gone (delete its entry then) or a new one appears.
 KNOWN_CYCLES = [
-    ["rp2build.sources.synthetic.generate", "rp2build.sources.synthetic.mcap_writer"],  # the synthetic generator
+    ["rp2build.synthetic.generate", "rp2build.synthetic.mcap_writer"],  # the synthetic generator
 ]
 
 

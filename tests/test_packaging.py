@@ -37,7 +37,7 @@ def test_pipeline_by_path_or_packaged_name(tmp_path, monkeypatch):
     (tmp_path / "mini.toml").write_text("[sampling]\n")
     assert pipeline_path("mini.toml") == Path("mini.toml")  # a file of that name wins
     assert pipeline_path("conf/nowhere.toml") == Path("conf/nowhere.toml")  # a path is never a packaged name
-    packaged = r"\['check_shards', 'mini', 'rp2_waymo'\]"
+    packaged = r"\['accuracy', 'check_shards', 'mini', 'rp2_waymo'\]"
     with pytest.raises(ConfigError, match=r"nope: not found \(nor a packaged pipeline: " + packaged + r"\)"):
         pipeline_path("nope")
 
@@ -56,7 +56,7 @@ def wheel_venv(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("wheel")
     src = tmp / "src"
     ignore = shutil.ignore_patterns("__pycache__", "*.egg-info", "build", ".*")
-    for name in ("rp2build", "schemas", "pipelines"):  # schemas/: the top-level package, or its JSON renderings
+    for name in ("rp2build", "schemas", "pipelines"):  # the package, and the top-level JSON renderings and configs
         if (REPO / name).is_dir():
             shutil.copytree(REPO / name, src / name, ignore=ignore)
     for name in ("pyproject.toml", "README.md"):
@@ -101,7 +101,8 @@ def test_wheel_metadata_core_and_extras(wheel_venv):
         text = zf.read(meta).decode()
         for p in PACKAGED_PIPELINES.glob("*.toml"):
             assert zf.read(f"rp2build/pipelines/{p.name}") == p.read_bytes()
-    assert any(n.endswith("schemas/sample_v1.json") for n in names)
+    assert "rp2build/schemas/sample_v1.json" in names and "rp2build/schemas/sample_v2.json" in names
+    assert not any(n.startswith(("schemas/", "pipelines/")) for n in names)  # no top-level import name
     reqs = re.findall(r"^Requires-Dist: (.+)$", text, re.M)
     core = {re.split(r"[ ;<>=!\[]", r)[0].lower() for r in reqs if "extra ==" not in r}
     assert core == CORE
@@ -140,6 +141,7 @@ def test_wheel_runs_a_build_from_outside_the_repository(wheel_venv, tmp_path):
     for args, extra in ((["synth", "--out", "x"], "synth"), (["train", "--data", "out"], "train"),
                         (["extract", "--input", "root", "--out", "o2", "--executor", "dask"], "dask")):  # fmt: skip
         proc = _run([exe, *args], env=core, cwd=work, ok=False)
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert proc.returncode == 1 and len(lines) == 1, proc.stderr
-        assert f"pip install 'rp2build[{extra}]'" in lines[0], lines[0]
+        # the error is one line (warnings before it, such as a split folder the root lacks, are lines of their own)
+        errors = [line for line in proc.stderr.splitlines() if ": error: " in line]
+        assert proc.returncode == 1 and len(errors) == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert f"pip install 'rp2build[{extra}]'" in errors[0], errors[0]

@@ -20,8 +20,8 @@ import pyarrow.parquet as pq
 
 from rp2build.errors import SchemaError, ShapeError
 from rp2build.io.atomic import atomic_path
-from schemas import SAMPLE_SCHEMA, SAMPLE_SCHEMA_V2, validate_table, validate_table_v2
-from schemas.sample_v2 import NULLABLE_COLUMNS
+from rp2build.schemas import SAMPLE_SCHEMA, SAMPLE_SCHEMA_V2, validate_table, validate_table_v2
+from rp2build.schemas.sample_v2 import NULLABLE_COLUMNS
 
 #: Columns holding encoded images: uncompressed, no dictionary, no statistics.
 IMAGE_COLUMNS: tuple[str, ...] = ("image_target", "image_source", "image_source_warped")

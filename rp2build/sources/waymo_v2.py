@@ -1,7 +1,7 @@
 """Reader of Waymo Open Dataset v2 Parquet segments (``<root>/<split>/<component>/<segment>.parquet``).
 
 Reads with pyarrow and numpy only, from a local path or any ``pyarrow.fs`` URI (``s3://``, ``gs://``,
-``file://``), and hands typed records (:mod:`rp2build.sources.records`) inwards.
+``file://``), and hands typed records (:mod:`rp2build.records`) inwards.
 
 Files are read defensively (``WAYMO_V2.md``, "Read defensively"): transforms as float32 or float64, ``list`` or
 ``fixed_size_list``; ``key.camera_name`` / ``key.laser_name`` as integers or as strings (``'FRONT'``, ``'TOP'``);
@@ -38,9 +38,7 @@ import pyarrow.parquet as pq
 
 from rp2build.errors import InputError, ShapeError
 from rp2build.geometry.frames import invert_rigid
-from rp2build.sources import range_image as ri
-from rp2build.sources import waymo_schema as ws
-from rp2build.sources.records import (
+from rp2build.records import (
     CAMERA_IDS,
     CAMERA_NAMES,
     LASER_IDS,
@@ -52,6 +50,8 @@ from rp2build.sources.records import (
     LidarCalibration,
     LidarPoints,
 )
+from rp2build.sources import range_image as ri
+from rp2build.sources import waymo_schema as ws
 
 #: Decoded row groups held per component file while iterating frames (see the module docstring).
 _ROW_GROUP_CACHE = 2

@@ -72,12 +72,12 @@ from rp2build.io.npz import npz_bytes
 from rp2build.io.provenance import Provenance, current_marker, invalidate, stage_fields, unit_key
 from rp2build.io.samples import ShardWriter, encode_image, table_rows
 from rp2build.progress import tqdm
+from rp2build.records import CAMERA_NAMES, ROAD_CLASSES
 from rp2build.runner import SegmentTask, failure_path, run_segments
 from rp2build.scenes import SegmentFeatures, classify_scene
+from rp2build.schemas import SAMPLE_SCHEMA_V2
 from rp2build.sources.jpeg import decode_checked
-from rp2build.sources.records import CAMERA_NAMES, ROAD_CLASSES
 from rp2build.stages.moving_objects import MovingParams, PixelRays, SampleBoxes
-from schemas import SAMPLE_SCHEMA_V2
 
 STAGE = "build_samples"
 #: A ground-truth point counts as road in the QA when closer than this to the plane (metres).
@@ -951,7 +951,7 @@ class _SegmentBuilder:
             "plane_rmse_m": rmse,
             "road_error_unwarped": err_unwarped,
             "road_error_warped": err_warped,
-            # --- schema v2: rolling shutter (schemas/sample_v2.py) -------------------------------------------
+            # --- schema v2: rolling shutter (rp2build/schemas/sample_v2.py) -------------------------------------------
             **_shutter_columns("target", rs_t, pose_t),
             **_shutter_columns("source", rs_s, pose_s),
             "shutter_model": _model_name(rs_t, rolling),
@@ -960,7 +960,7 @@ class _SegmentBuilder:
             "homography_max_deviation_px": float(deviation),
             # --- end of the rolling-shutter block ------------------------------------------------------------
         }
-        # --- schema v2: moving objects (schemas/sample_v2.py) ---------------------------------------------
+        # --- schema v2: moving objects (rp2build/schemas/sample_v2.py) ---------------------------------------------
         # Global shutter: the images' own poses (absolute world). Rolling shutter: the reference poses and each
         # pixel's camera at its own capture time, all in the world shifted by -origin, as the frames' vehicle poses.
         wfv_t, wfv_s = pose_t.world_from_vehicle, pose_s.world_from_vehicle

@@ -44,11 +44,11 @@ from rp2build.io.boxes import write_boxes
 from rp2build.io.provenance import Provenance, current_marker, file_fingerprint, invalidate, stage_fields
 from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs, segment_phase
 from rp2build.progress import tqdm
+from rp2build.records import CAMERA_NAMES, CameraCalibration, FrameStats, LidarCalibration, LidarPoints
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures
 from rp2build.sources import waymo_schema as ws
 from rp2build.sources.boxes import read_lidar_boxes
-from rp2build.sources.records import CAMERA_NAMES, CameraCalibration, FrameStats, LidarCalibration, LidarPoints
 
 STAGE = "extract"
 #: Waymo object type PEDESTRIAN of the ``stats`` counts.

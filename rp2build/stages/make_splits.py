@@ -134,7 +134,7 @@ def _shard_standing(extract_done: dict, built: dict, split: str, segment: str) -
 
 def run(config: MakeSplitsConfig) -> int:
     """Write the manifests and ``dataset.json`` of ``config.out``; returns 1 when some segment failed."""
-    from schemas import SCHEMA_VERSION
+    from rp2build.schemas import SCHEMA_VERSION
 
     out = Path(config.out)
     extract_done = _markers(out, "extract")

@@ -55,11 +55,11 @@ from rp2build.geometry.frames import check_rigid
 from rp2build.geometry.parallax import apply_homography, depth_height_from_gamma, residual_flow
 from rp2build.io.atomic import read_json
 from rp2build.io.samples import IMAGE_COLUMNS, decode_image, iter_row_groups, open_shard, table_rows
+from rp2build.records import CAMERA_NAMES, SEMANTIC_CLASSES
 from rp2build.scenes import SCENES
-from rp2build.sources.records import CAMERA_NAMES, SEMANTIC_CLASSES
+from rp2build.schemas import SAMPLE_SCHEMA, validate_table
 from rp2build.stages import verify_data
 from rp2build.stages.verify_moving import check_moving
-from schemas import SAMPLE_SCHEMA, validate_table
 
 #: Manifest name of each Waymo split folder (as make-splits writes them).
 MANIFEST_OF_SPLIT = {"training": "train", "validation": "val", "testing": "test"}

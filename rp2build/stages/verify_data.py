@@ -57,7 +57,7 @@ import pyarrow as pa
 from rp2build.errors import Rp2Error
 from rp2build.geometry.parallax import residual_flow, road_homography
 from rp2build.io.samples import decode_image, iter_sample_rows
-from rp2build.sources.records import ROAD_CLASSES
+from rp2build.records import ROAD_CLASSES
 
 #: Ground-truth points this close to the plane are road in the road error (as build-samples' QA).
 ROAD_HEIGHT_TOL_M = 0.05

@@ -12,7 +12,7 @@ from rp2build.io.samples import (
     iter_sample_rows,
     write_shard,
 )
-from schemas import SAMPLE_SCHEMA
+from rp2build.schemas import SAMPLE_SCHEMA
 
 
 def fake_row(i: int, rng: np.random.Generator, n_gt: int = 50, image_bytes: int = 20000) -> dict:

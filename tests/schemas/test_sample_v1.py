@@ -6,8 +6,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from rp2build.errors import SchemaError
-from schemas import sample_v1
-from schemas.sample_v1 import SAMPLE_SCHEMA, SCHEMA_VERSION, schema_as_json, validate_table
+from rp2build.schemas import sample_v1
+from rp2build.schemas.sample_v1 import SAMPLE_SCHEMA, SCHEMA_VERSION, schema_as_json, validate_table
 
 F64, F32 = pa.float64(), pa.float32()
 # SAMPLES.md, "Sample row (schema version 1)", in table order, written out independently of the code.

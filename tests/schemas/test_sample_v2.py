@@ -6,8 +6,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from rp2build.errors import SchemaError
-from schemas import sample_v1, sample_v2
-from schemas.sample_v2 import SAMPLE_SCHEMA, SCHEMA_VERSION, V2_COLUMNS, validate_table, version_of
+from rp2build.schemas import sample_v1, sample_v2
+from rp2build.schemas.sample_v2 import SAMPLE_SCHEMA, SCHEMA_VERSION, V2_COLUMNS, validate_table, version_of
 from tests.schemas.test_sample_v1 import EXPECTED as EXPECTED_V1
 from tests.schemas.test_sample_v1 import one_row as one_v1_row
 
@@ -103,3 +103,13 @@ def test_committed_json_equals_generated():
     assert committed == sample_v2.render_schema_json()
     # the v1 rendering is unchanged
     assert sample_v1.SCHEMA_JSON_PATH.read_text(encoding="utf-8") == sample_v1.render_schema_json()
+
+
+def test_the_top_level_renderings_are_the_packaged_ones():
+    from pathlib import Path
+
+    top = Path(__file__).resolve().parents[2] / "schemas"
+    for module in (sample_v1, sample_v2):
+        assert (top / module.SCHEMA_JSON_PATH.name).read_bytes() == module.SCHEMA_JSON_PATH.read_bytes(), (
+            f"schemas/{module.SCHEMA_JSON_PATH.name} differs from the package: cp rp2build/schemas/*.json schemas/"
+        )

@@ -37,10 +37,10 @@ from rp2build.io.samples import iter_sample_rows
 from rp2build.sources import open_dataset
 from rp2build.sources.mcap import McapDataset
 from rp2build.sources.mcap.ros2_msgs import message_definition
-from rp2build.sources.synthetic import SynthConfig, run
-from rp2build.sources.synthetic.mcap_writer import FOXGLOVE, ROS2, ROS2_BASE_HEIGHT_M, mcap_config, recording_path
 from rp2build.sources.waymo_v2 import WaymoV2Dataset
 from rp2build.stages import build_samples, extract, fit_planes, make_splits, verify
+from rp2build.synthetic import SynthConfig, run
+from rp2build.synthetic.mcap_writer import FOXGLOVE, ROS2, ROS2_BASE_HEIGHT_M, mcap_config, recording_path
 
 DRIVE = dict(frames=6, width=320, height=214, grade_percent=3.0, cross_slope_percent=1.5, seed=7, progress=False,
              global_shutter=True)  # the MCAP recording carries no shutter model: compare like with like
@@ -383,7 +383,7 @@ def mcap_truth_agreement(root: Path, out: Path) -> tuple[int, int, np.ndarray]:
     of every sample of ``out`` (as ``tests/stages/samples_helpers.truth_agreement``; MCAP frames are the FRONT
     image stamps, so a sample's frame is found by the truth's camera exposure time)."""
     from rp2build.geometry.plane import plane_in_camera
-    from rp2build.sources.synthetic import load_truth, raycast_depth
+    from rp2build.synthetic import load_truth, raycast_depth
 
     bad_total = total = 0
     errors = []
@@ -425,9 +425,9 @@ def image_offsets_px(spec, out: Path) -> np.ndarray:
     a pinhole camera with the stored K: (N, 2) over a grid of patches of every sample (phase correlation)."""
     import cv2
 
-    from rp2build.sources.synthetic import Drive
-    from rp2build.sources.synthetic.optics import CameraModel
-    from rp2build.sources.synthetic.render import CameraRenderer
+    from rp2build.synthetic import Drive
+    from rp2build.synthetic.optics import CameraModel
+    from rp2build.synthetic.render import CameraRenderer
 
     drive = Drive(spec)
     shifts = []
@@ -455,7 +455,7 @@ def image_offsets_px(spec, out: Path) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def lens_builds(tmp_path_factory) -> dict[str, dict[str, Any]]:
-    from rp2build.sources.synthetic import resolve_segments
+    from rp2build.synthetic import resolve_segments
 
     out = {}
     for lens, corners in (("plumb_bob", 0), ("rational_polynomial", 2), ("equidistant", 1)):
@@ -507,7 +507,7 @@ def test_lenses_and_corner_lidars_build_with_defaults_and_agree_with_the_truth(l
 
 
 def test_a_calibration_that_changes_mid_recording_is_used_from_its_stamp(tmp_path):
-    from rp2build.sources.synthetic import resolve_segments
+    from rp2build.synthetic import resolve_segments
 
     config = SynthConfig(out=str(tmp_path / "d"), recalibrate_at=2, **LENS_DRIVE)
     (seg,) = run(config)

@@ -1,4 +1,4 @@
-"""Shared fixtures of the stage tests: a tiny synthetic Waymo v2 root (``rp2build.sources.synthetic``).
+"""Shared fixtures of the stage tests: a tiny synthetic Waymo v2 root (``rp2build.synthetic``).
 
 ``synth_root`` (session scope) holds two segments of 8 frames at 480 x 320, FRONT camera only:
 
@@ -53,7 +53,7 @@ def make_synth_root(
     Returns:
         The root: ``ROOT/<split>/<component>/<segment>.parquet`` plus ``ROOT/<split>/truth/``.
     """
-    from rp2build.sources.synthetic import SynthConfig, run
+    from rp2build.synthetic import SynthConfig, run
 
     root = tmp_path_factory.mktemp(name)
     for spec in segments:

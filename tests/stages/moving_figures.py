@@ -8,9 +8,9 @@ folder, and prints: agreement of ``gt_moving`` with the truth (each point traced
 made it, in the exact world), points on parked cars that are flagged, and the IoU of ``moving_mask_target`` /
 ``moving_mask_source`` with the truth moving-box pixels on every sample that shows a moving object.
 
-The truth is the generator's own (:mod:`rp2build.sources.synthetic`), nothing of the builder: each stored pixel
+The truth is the generator's own (:mod:`rp2build.synthetic`), nothing of the builder: each stored pixel
 goes back to the raw position it is sampled from (the generator's undistortion, crop, resize), is exposed at
-that position's time (its :class:`~rp2build.sources.synthetic.optics.ShutterTiming`) from the exact camera pose
+that position's time (its :class:`~rp2build.synthetic.optics.ShutterTiming`) from the exact camera pose
 at that time, and meets every object at its exact pose at that time. ``global-shutter mask`` is what a
 global-shutter model of the truth gives on the same images (every pixel from the camera at ``pose_timestamp``,
 objects at that time) scored against the same truth; the second line is the builder with ``[build_samples]
@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from rp2build.io.samples import iter_sample_rows
-from rp2build.sources.synthetic import load_truth
-from rp2build.sources.synthetic.boxes import truth_moving_pixels, truth_moving_pixels_at, truth_moving_points
 from rp2build.stages.moving_objects import decode_mask
+from rp2build.synthetic import load_truth
+from rp2build.synthetic.boxes import truth_moving_pixels, truth_moving_pixels_at, truth_moving_points
 
 _COLUMNS = ["sample_id", "camera", "timestamp_target_us", "timestamp_source_us", "intrinsics", "width", "height",
             "gt_u_px", "gt_v_px", "gt_depth_m", "gt_moving", "gt_object_id", "object_ids", "moving_mask_target",
@@ -143,7 +143,7 @@ def rebuild_samples(out: Path, shutter: str) -> None:
 
 
 def main() -> None:
-    from rp2build.sources.synthetic import SynthConfig, run
+    from rp2build.synthetic import SynthConfig, run
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=8)

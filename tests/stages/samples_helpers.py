@@ -104,7 +104,7 @@ def truth_agreement(root: Path, out: Path) -> tuple[int, int, np.ndarray]:
     from rp2build.geometry.frames import invert_rigid
     from rp2build.geometry.parallax import apply_homography
     from rp2build.geometry.plane import plane_in_camera
-    from rp2build.sources.synthetic import load_truth, raycast_depth
+    from rp2build.synthetic import load_truth, raycast_depth
 
     bad_total = total = 0
     errors = []

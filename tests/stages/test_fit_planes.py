@@ -169,7 +169,7 @@ def plane_errors(root: Path, out: Path) -> list[tuple[str, float | None, float |
     The camera height is the reference camera's, at its exposure (the pose every sample uses):
     ``m · c - e`` with the fitted and with the true plane.
     """
-    from rp2build.sources.synthetic import load_truth
+    from rp2build.synthetic import load_truth
 
     results = []
     for path in sorted((out / "fit_planes").glob("*/*/planes.parquet")):

@@ -13,12 +13,12 @@ import pytest
 from rp2build.config import MakeSplitsConfig
 from rp2build.errors import InputError
 from rp2build.io.samples import iter_sample_rows
+from rp2build.schemas import validate_table
 from rp2build.sources import waymo_schema as ws
 from rp2build.sources.boxes import ABSENT_FILE, read_lidar_boxes
 from rp2build.sources.waymo_v2 import WaymoV2Dataset
 from rp2build.stages import make_splits
 from rp2build.stages.moving_objects import MOVING_COLUMNS, decode_mask
-from schemas import validate_table
 from tests.stages.conftest import make_synth_root, segment_names
 from tests.stages.moving_figures import build, moving_figures, rebuild_samples
 
@@ -195,8 +195,8 @@ def test_mask_rays_are_the_truth_pixel_rays_at_their_exposure_times(moving_root,
     # generator's own: raw position of the stored pixel, its exposure time, the exact camera pose then.
     from rp2build.config import BuildSamplesConfig
     from rp2build.runner import SegmentTask
-    from rp2build.sources.synthetic import load_truth
     from rp2build.stages.build_samples import _SegmentBuilder
+    from rp2build.synthetic import load_truth
     from tests.stages.moving_figures import CROP, RESIZE
 
     split, seg = _SEGMENTS[1]["split"], segment_names(moving_root, _SEGMENTS[1]["split"])[0]

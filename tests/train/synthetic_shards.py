@@ -19,7 +19,7 @@ import numpy as np
 from rp2build.geometry import parallax
 from rp2build.geometry.frames import make_transform, rotation_from_rpy
 from rp2build.io.samples import encode_image, write_shard
-from schemas import validate_table
+from rp2build.schemas import validate_table
 
 WIDTH, HEIGHT = 128, 64
 SUPERSAMPLE = 3

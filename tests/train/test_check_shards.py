@@ -76,7 +76,7 @@ def test_check_preset_validates_on_moving_segments_of_every_scene():
     """The check-shards preset: >= 3 moving validation segments over city, suburb, highway and night; a tuning
     split (testing) that is neither training nor validation; its pipeline table builds the command's config."""
     from rp2build.config import build_config, load_pipeline
-    from rp2build.sources.synthetic.config import SynthConfig, resolve_segments
+    from rp2build.synthetic.config import SynthConfig, resolve_segments
 
     specs = resolve_segments(SynthConfig(preset="check"))
     val = [s for s in specs if s.split == "validation"]

@@ -86,6 +86,16 @@ from rp2build.geometry.camera import DISTORTION_MODELS, EQUIDISTANT, PLUMB_BOB, 
 from rp2build.geometry.checks import as_camera_matrix
 from rp2build.geometry.frames import OPTICAL_FROM_CAM, invert_rigid, make_transform
 from rp2build.geometry.quaternion import quaternion_from_rotation
+from rp2build.records import (
+    CAMERA_NAMES,
+    LASER_NAMES,
+    CameraCalibration,
+    CameraImage,
+    Frame,
+    FrameStats,
+    LidarCalibration,
+    LidarPoints,
+)
 from rp2build.sources.mcap.messages import (
     CALIBRATION,
     CLOUD,
@@ -103,16 +113,6 @@ from rp2build.sources.mcap.messages import (
 )
 from rp2build.sources.mcap.ros2_msgs import short_name
 from rp2build.sources.mcap.tf import PoseTrack, TransformLookupError, TransformTree, frame_name
-from rp2build.sources.records import (
-    CAMERA_NAMES,
-    LASER_NAMES,
-    CameraCalibration,
-    CameraImage,
-    Frame,
-    FrameStats,
-    LidarCalibration,
-    LidarPoints,
-)
 from rp2build.sources.waymo_schema import SPLITS
 
 TOP = 1

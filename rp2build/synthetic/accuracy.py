@@ -45,7 +45,7 @@ import pyarrow.parquet as pq
 from scipy.spatial import cKDTree
 
 from rp2build.errors import InputError
-from rp2build.sources.synthetic.truth import SegmentTruth, load_truth
+from rp2build.synthetic.truth import SegmentTruth, load_truth
 
 ROAD_CLASSES = (18, 19)
 BLOCK_PX = 16

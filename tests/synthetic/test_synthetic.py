@@ -14,11 +14,11 @@ from rp2build.errors import ConfigError
 from rp2build.geometry.frames import invert_rigid
 from rp2build.sources import range_image as ri
 from rp2build.sources import waymo_schema as ws
-from rp2build.sources.synthetic import SynthConfig, load_truth, raycast, raycast_depth, resolve_segments, run
-from rp2build.sources.synthetic.drive import Drive
-from rp2build.sources.synthetic.sensors import camera_rig
-from rp2build.sources.synthetic.waymo_writer import LCP_RETURN_VALUES, LCP_SCHEMA, LIDAR_CAMERA_PROJECTION
 from rp2build.sources.waymo_v2 import WaymoV2Dataset
+from rp2build.synthetic import SynthConfig, load_truth, raycast, raycast_depth, resolve_segments, run
+from rp2build.synthetic.drive import Drive
+from rp2build.synthetic.sensors import camera_rig
+from rp2build.synthetic.waymo_writer import LCP_RETURN_VALUES, LCP_SCHEMA, LIDAR_CAMERA_PROJECTION
 
 SMALL = dict(width=192, height=128, progress=False)
 COMPONENTS = (*ws.REQUIRED_COMPONENTS, *ws.OPTIONAL_COMPONENTS)  # + lidar_camera_projection (LCP_SCHEMA)
@@ -370,7 +370,7 @@ def test_velocities_are_written_as_waymo_does(rolling):
 
 def test_each_raw_column_is_exposed_from_its_own_pose(rolling, monkeypatch):
     """Column i of the rolling-shutter image equals column i of a global image taken at column i's time."""
-    from rp2build.sources.synthetic import render as render_mod
+    from rp2build.synthetic import render as render_mod
 
     root, seg, cfg = rolling
     drive = Drive(resolve_segments(cfg)[0])

@@ -26,9 +26,9 @@ import pyarrow.parquet as pq
 
 from rp2build.io.atomic import atomic_path
 from rp2build.sources import waymo_schema as ws
-from rp2build.sources.synthetic.drive import SynthFrame
-from rp2build.sources.synthetic.optics import CAMERA_NAMES, GLOBAL_SHUTTER, LASER_NAMES
-from rp2build.sources.synthetic.sensors import CameraRig, LidarRig
+from rp2build.synthetic.drive import SynthFrame
+from rp2build.synthetic.optics import CAMERA_NAMES, GLOBAL_SHUTTER, LASER_NAMES
+from rp2build.synthetic.sensors import CameraRig, LidarRig
 
 TOP = 1
 #: Waymo's optional ``lidar_camera_projection`` component (``LiDARCameraProjectionComponent``): keys segment,

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rp2build.errors import ShapeError
-from rp2build.sources.synthetic.optics import rotation_rpy
+from rp2build.synthetic.optics import rotation_rpy
 
 #: Frame period of the drive (10 Hz), microseconds.
 FRAME_PERIOD_US = 100_000

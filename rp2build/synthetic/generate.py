@@ -11,11 +11,11 @@ import numpy as np
 from tqdm import tqdm
 
 from rp2build.sources import waymo_schema as ws
-from rp2build.sources.synthetic.boxes import box_truth_arrays, lidar_box_rows
-from rp2build.sources.synthetic.config import SegmentSpec, SynthConfig, resolve_segments
-from rp2build.sources.synthetic.drive import Drive
-from rp2build.sources.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
-from rp2build.sources.synthetic.waymo_writer import COMPONENTS, WaymoSegmentWriter
+from rp2build.synthetic.boxes import box_truth_arrays, lidar_box_rows
+from rp2build.synthetic.config import SegmentSpec, SynthConfig, resolve_segments
+from rp2build.synthetic.drive import Drive
+from rp2build.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
+from rp2build.synthetic.waymo_writer import COMPONENTS, WaymoSegmentWriter
 
 
 @dataclass(frozen=True)
@@ -109,7 +109,7 @@ def run(config: SynthConfig) -> list[SyntheticSegment]:
         if config.format == "waymo":
             seg = write_segment(spec, config.out, overwrite=config.overwrite, progress=config.progress)
         else:
-            from rp2build.sources.synthetic.mcap_writer import families_of, write_segment_mcap
+            from rp2build.synthetic.mcap_writer import families_of, write_segment_mcap
 
             seg = write_segment_mcap(spec, config.out, families_of(config.format), overwrite=config.overwrite,
                                      progress=config.progress, lens=config.lens,

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rp2build.sources.synthetic.trajectory import Mover, Route, Suspension
+from rp2build.synthetic.trajectory import Mover, Route, Suspension
 
 # --- Waymo LiDAR semantic classes used here ------------------------------------------------------------------
 CAR, PEDESTRIAN, SIGN, POLE, BUILDING, VEGETATION, TRUNK = 1, 7, 8, 10, 14, 15, 16

@@ -12,8 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from rp2build.cli import main
-from rp2build.sources.synthetic import SynthConfig, run
-from rp2build.sources.synthetic.accuracy import measure_build
+from rp2build.synthetic import SynthConfig, run
+from rp2build.synthetic.accuracy import measure_build
 
 PIPELINE = """
 [sampling]

@@ -58,10 +58,10 @@ Public API: :class:`SynthConfig`, :func:`run`, :class:`SyntheticSegment`, :func:
 frames for other writers); ``accuracy`` (``rp2build accuracy``: builds against the truth).
 """
 
-from rp2build.sources.synthetic.config import SegmentSpec, SynthConfig, resolve_segments
-from rp2build.sources.synthetic.drive import Drive, SynthFrame
-from rp2build.sources.synthetic.generate import SyntheticSegment, run, write_segment
-from rp2build.sources.synthetic.truth import SegmentTruth, load_truth, raycast, raycast_depth, truth_paths
+from rp2build.synthetic.config import SegmentSpec, SynthConfig, resolve_segments
+from rp2build.synthetic.drive import Drive, SynthFrame
+from rp2build.synthetic.generate import SyntheticSegment, run, write_segment
+from rp2build.synthetic.truth import SegmentTruth, load_truth, raycast, raycast_depth, truth_paths
 
 __all__ = [
     "Drive",

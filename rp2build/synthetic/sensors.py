@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rp2build.errors import ConfigError
-from rp2build.sources.synthetic.optics import (
+from rp2build.synthetic.optics import (
     CAMERA_NAMES,
     GLOBAL_SHUTTER,
     LEFT_TO_RIGHT,
@@ -27,7 +27,7 @@ from rp2build.sources.synthetic.optics import (
     rigid,
     rotation_rpy,
 )
-from rp2build.sources.synthetic.trajectory import SWEEP_S, camera_pose_offset_s
+from rp2build.synthetic.trajectory import SWEEP_S, camera_pose_offset_s
 
 #: Reference image size of the front cameras (FRONT, FRONT_LEFT, FRONT_RIGHT) and of the SIDE cameras.
 FRONT_SIZE_PX = (1920, 1280)

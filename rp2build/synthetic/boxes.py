@@ -28,8 +28,8 @@ from __future__ import annotations
 import numpy as np
 
 from rp2build.sources import waymo_schema as ws
-from rp2build.sources.synthetic.scene import CAR, PEDESTRIAN
-from rp2build.sources.synthetic.trajectory import SWEEP_S, VEHICLE_POSE_OFFSET_S, sweep_fraction_of_azimuth
+from rp2build.synthetic.scene import CAR, PEDESTRIAN
+from rp2build.synthetic.trajectory import SWEEP_S, VEHICLE_POSE_OFFSET_S, sweep_fraction_of_azimuth
 
 #: Waymo object types written for the mesh labels.
 OBJECT_TYPE = {CAR: 1, PEDESTRIAN: 2}
@@ -155,7 +155,7 @@ def lidar_box_rows(drive, frame, segment: str, boxes: dict[str, np.ndarray]) -> 
 
 
 def _truth_pose(truth):
-    from rp2build.sources.synthetic.truth import _mover
+    from rp2build.synthetic.truth import _mover
 
     route = truth.route
     motion = truth.arrays["dynamic_motion"]
@@ -219,7 +219,7 @@ def truth_moving_pixels_at(truth, frame: int, camera: int, x_px: np.ndarray, y_p
     pose at that time along its own ray (:meth:`.optics.CameraModel.rays`), against every labelled box of the
     frame at its exact pose at that time.
     """
-    from rp2build.sources.synthetic.truth import _mover
+    from rp2build.synthetic.truth import _mover
 
     a = truth.arrays
     x, y = np.asarray(x_px, np.float64).ravel(), np.asarray(y_px, np.float64).ravel()
@@ -260,7 +260,7 @@ def truth_moving_points(truth, frame: int, points_world: np.ndarray) -> tuple[np
     Returns:
         moving: (N,) bool; instance: (N,) int32 mesh instance of the surface hit (0: none, or not at the point).
     """
-    from rp2build.sources.synthetic.truth import _caster, _mover
+    from rp2build.synthetic.truth import _caster, _mover
 
     a = truth.arrays
     pts = np.asarray(points_world, np.float64).reshape(-1, 3)

@@ -56,8 +56,8 @@ from rp2build.geometry.frames import invert_rigid, invert_rigid_many
 from rp2build.geometry.plane import Plane
 from rp2build.io.atomic import write_bytes
 from rp2build.io.npz import npz_bytes
-from rp2build.sources.synthetic.capture import capture as _capture
-from rp2build.sources.synthetic.optics import (
+from rp2build.synthetic.capture import capture as _capture
+from rp2build.synthetic.optics import (
     CAMERA_NAMES,
     CameraModel,
     ShutterTiming,
@@ -65,9 +65,9 @@ from rp2build.sources.synthetic.optics import (
     lens_of_coefficients,
     stored_from_undistorted,
 )
-from rp2build.sources.synthetic.raycast import Caster
-from rp2build.sources.synthetic.scene import Mesh
-from rp2build.sources.synthetic.trajectory import Mover, RoadPlane, Route, Suspension
+from rp2build.synthetic.raycast import Caster
+from rp2build.synthetic.scene import Mesh
+from rp2build.synthetic.trajectory import Mover, RoadPlane, Route, Suspension
 
 #: Bumped whenever the generator changes what it writes for a spec (reruns then rewrite).
 GENERATOR_VERSION = 3
@@ -296,7 +296,7 @@ class SegmentTruth:
 
 def build_truth_arrays(drive) -> dict[str, np.ndarray]:
     """The ``.npz`` arrays of a :class:`.drive.Drive` (no rendering)."""
-    from rp2build.sources.synthetic.drive import VEHICLE_POSE_OFFSET_S
+    from rp2build.synthetic.drive import VEHICLE_POSE_OFFSET_S
 
     f = drive.spec.frames
     ts = np.array([drive.timestamp_us(i) for i in range(f)], np.int64)
@@ -354,8 +354,8 @@ def build_truth_arrays(drive) -> dict[str, np.ndarray]:
 
 def build_truth_params(drive) -> dict:
     """The ``.json`` content of a :class:`.drive.Drive`."""
-    from rp2build.sources.synthetic import drive as drive_mod
-    from rp2build.sources.synthetic import trajectory as tr
+    from rp2build.synthetic import drive as drive_mod
+    from rp2build.synthetic import trajectory as tr
 
     r = drive.route
     return {

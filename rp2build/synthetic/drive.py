@@ -27,15 +27,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from rp2build.geometry.frames import invert_rigid, invert_rigid_many
-from rp2build.sources.synthetic.capture import Capture, capture
-from rp2build.sources.synthetic.config import SegmentSpec
-from rp2build.sources.synthetic.lidar import LidarSweep, sweep
-from rp2build.sources.synthetic.optics import ShutterTiming
-from rp2build.sources.synthetic.raycast import Caster
-from rp2build.sources.synthetic.render import CameraRenderer, NoiseBank, encode_jpeg, make_lighting
-from rp2build.sources.synthetic.scene import World, build_world, make_layout
-from rp2build.sources.synthetic.sensors import CameraRig, LidarRig, camera_rig, top_lidar
-from rp2build.sources.synthetic.trajectory import (
+from rp2build.synthetic.capture import Capture, capture
+from rp2build.synthetic.config import SegmentSpec
+from rp2build.synthetic.lidar import LidarSweep, sweep
+from rp2build.synthetic.optics import ShutterTiming
+from rp2build.synthetic.raycast import Caster
+from rp2build.synthetic.render import CameraRenderer, NoiseBank, encode_jpeg, make_lighting
+from rp2build.synthetic.scene import World, build_world, make_layout
+from rp2build.synthetic.sensors import CameraRig, LidarRig, camera_rig, top_lidar
+from rp2build.synthetic.trajectory import (
     FRAME_PERIOD_US,
     VEHICLE_POSE_OFFSET_S,
     Mover,

@@ -5,7 +5,7 @@ every camera quantity is in the ``optical`` frame (x right, y down, z forward), 
 integers. Readers need nothing but pyarrow. Columns may be added in later versions; the ones here keep their
 meaning and type. ``schemas/sample_v1.json`` is a rendering of :data:`SAMPLE_SCHEMA` made by
 :func:`schema_as_json` (regenerate with
-``python -c 'from schemas.sample_v1 import write_schema_json; write_schema_json()'``).
+``python -c 'from rp2build.schemas.sample_v1 import write_schema_json; write_schema_json()'``).
 """
 
 from __future__ import annotations

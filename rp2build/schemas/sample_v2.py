@@ -33,7 +33,7 @@ z-depth in the camera at ``t*``; its plane there is the reference plane carried 
 time with their own track velocity) and ``moving_object_count``, ``moving_pixel_count``.
 
 ``schemas/sample_v2.json`` is a rendering of :data:`SAMPLE_SCHEMA` (regenerate with
-``python -c 'from schemas.sample_v2 import write_schema_json; write_schema_json()'``).
+``python -c 'from rp2build.schemas.sample_v2 import write_schema_json; write_schema_json()'``).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from rp2build.errors import SchemaError
-from schemas import sample_v1
+from rp2build.schemas import sample_v1
 
 #: Version of the sample row written into every dataset (``dataset.json``) and the schema metadata.
 SCHEMA_VERSION = 2

@@ -1,6 +1,6 @@
 """Benchmark (not a test): time ``rp2build synth`` for one full-resolution segment.
 
-Run: ``.venv/bin/python -m rp2build.sources.synthetic.bench [--frames 12] [--width 1920 --height 1280]
+Run: ``.venv/bin/python -m rp2build.synthetic.bench [--frames 12] [--width 1920 --height 1280]
 [--out /tmp/rp2_synth_bench]``. Prints the wall time per segment and per frame and the peak memory (RSS).
 """
 
@@ -12,8 +12,8 @@ import resource
 import shutil
 import time
 
-from rp2build.sources.synthetic.config import SynthConfig
-from rp2build.sources.synthetic.generate import run
+from rp2build.synthetic.config import SynthConfig
+from rp2build.synthetic.generate import run
 
 
 def main() -> None:

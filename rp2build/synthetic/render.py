@@ -21,10 +21,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rp2build.sources.synthetic.optics import CAM_FROM_OPTICAL_ROT
-from rp2build.sources.synthetic.raycast import Caster, Hits
-from rp2build.sources.synthetic.scene import Mat, World
-from rp2build.sources.synthetic.sensors import CameraRig
+from rp2build.synthetic.optics import CAM_FROM_OPTICAL_ROT
+from rp2build.synthetic.raycast import Caster, Hits
+from rp2build.synthetic.scene import Mat, World
+from rp2build.synthetic.sensors import CameraRig
 
 _TILE = 256
 _TILE_FEATURE_PX = 16.0  # dominant wavelength of a noise tile, in tile pixels

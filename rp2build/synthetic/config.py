@@ -32,8 +32,8 @@ from typing import Literal
 import numpy as np
 
 from rp2build.errors import ConfigError
-from rp2build.sources.synthetic.sensors import camera_ids
 from rp2build.sources.waymo_schema import SPLITS
+from rp2build.synthetic.sensors import camera_ids
 
 TimeOfDay = Literal["Day", "Dawn/Dusk", "Night"]
 Location = Literal["location_sf", "location_phx", "location_other"]

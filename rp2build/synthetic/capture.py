@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rp2build.sources.synthetic.optics import CameraModel, ShutterTiming, cam_from_optical
+from rp2build.synthetic.optics import CameraModel, ShutterTiming, cam_from_optical
 
 #: Halvings of the bracket (its width is twice the readout: 2 * 44 ms / 2**48 ~ 3e-16 s).
 BISECTION_STEPS = 48

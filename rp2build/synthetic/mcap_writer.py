@@ -54,10 +54,10 @@ from rp2build.config import McapConfig
 from rp2build.geometry.frames import make_transform
 from rp2build.io.atomic import atomic_path
 from rp2build.sources.mcap.ros2_msgs import full_name, message_definition
-from rp2build.sources.synthetic.config import SegmentSpec
-from rp2build.sources.synthetic.drive import Drive
-from rp2build.sources.synthetic.lidar import LidarSweep, sweep
-from rp2build.sources.synthetic.optics import (
+from rp2build.synthetic.config import SegmentSpec
+from rp2build.synthetic.drive import Drive
+from rp2build.synthetic.lidar import LidarSweep, sweep
+from rp2build.synthetic.optics import (
     CAMERA_NAMES,
     PLUMB_BOB,
     CameraModel,
@@ -66,9 +66,9 @@ from rp2build.sources.synthetic.optics import (
     rigid,
     rotation_rpy,
 )
-from rp2build.sources.synthetic.sensors import LidarRig
-from rp2build.sources.synthetic.trajectory import FRAME_PERIOD_US, SWEEP_S
-from rp2build.sources.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
+from rp2build.synthetic.sensors import LidarRig
+from rp2build.synthetic.trajectory import FRAME_PERIOD_US, SWEEP_S
+from rp2build.synthetic.truth import build_truth_arrays, build_truth_params, truth_paths, write_truth
 
 FOXGLOVE, ROS2 = "foxglove", "ros2"
 FAMILIES = (FOXGLOVE, ROS2)
@@ -483,7 +483,7 @@ def write_segment_mcap(spec: SegmentSpec, root: str | Path, families: Sequence[s
     shift); the truth arrays keep the first calibration.
     """
     from rp2build.errors import ConfigError
-    from rp2build.sources.synthetic.generate import SyntheticSegment
+    from rp2build.synthetic.generate import SyntheticSegment
 
     if lens not in LENSES:
         raise ConfigError(f"synth: lens must be one of {list(LENSES)}, got {lens!r}")
