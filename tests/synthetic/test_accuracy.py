@@ -92,3 +92,35 @@ def test_cli_prints_one_table(built, capsys):
     out = capsys.readouterr().out
     assert out.startswith("| figure | a | b |") and "GT px vs exact capture, p95 (px)" in out
     assert "road alignment of image_source_warped" in out and "plane normal" in out
+
+
+@pytest.fixture(scope="module")
+def rolling(tmp_path_factory):
+    """A rolling-shutter drive (real FRONT timing, rigid body, 3 frames, 320x192, 20 m/s) built twice: with the
+    rolling-shutter model and as if global-shutter."""
+    from rp2build.stages.pipeline import RunConfig
+    from rp2build.stages.pipeline import run as run_pipeline
+
+    root = tmp_path_factory.mktemp("acc_rs")
+    run(SynthConfig(out=str(root / "in"), frames=3, width=320, height=192, speed_mps=20.0, moving_cars=0, seed=4,
+                    suspension=0.0, progress=False))  # fmt: skip
+    for shutter in ("auto", "global"):
+        toml = PIPELINE.replace("[build_samples]", f'[build_samples]\nshutter = "{shutter}"')
+        (root / f"{shutter}.toml").write_text(toml)
+        assert run_pipeline(RunConfig(input=str(root / "in"), out=str(root / shutter),
+                                      config=str(root / f"{shutter}.toml"))) == 0  # fmt: skip
+    return root
+
+
+def test_rolling_shutter_build_meets_the_exact_capture_and_a_global_one_does_not(rolling):
+    exact = measure_build(rolling / "auto", rolling / "in")
+    ignored = measure_build(rolling / "global", rolling / "in")
+    print(f"\nrolling shutter at 20 m/s, 320x192: GT px p95 {exact['gt_px_p95']:.4f} / {ignored['gt_px_p95']:.2f} px, "
+          f"depth median {exact['gt_depth_median_abs_mm']:.4f} / {ignored['gt_depth_median_abs_mm']:.1f} mm, "
+          f"warp p95 {exact['road_warp_p95_px']:.4f} / {ignored['road_warp_p95_px']:.3f} px (auto / global)")
+    assert exact["samples"] == 2 and exact["gt_matched_share"] > 0.99
+    # measured 0.0016 px, 0.0025 mm, 0.016 px (global: 7.2 px, 215 mm, 0.69 px)
+    assert exact["gt_px_p95"] < 0.01 and exact["gt_depth_median_abs_mm"] < 0.02
+    assert exact["road_warp_p95_px"] < 0.05
+    assert ignored["gt_px_p95"] > 2.0 and ignored["gt_depth_median_abs_mm"] > 50.0
+    assert ignored["road_warp_p95_px"] > 0.3
