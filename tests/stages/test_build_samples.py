@@ -206,6 +206,6 @@ def test_homography_and_ground_truth_against_the_truth_at_960x512(tmp_path_facto
     print(f"\n960x512: GT vs truth depth disagreement {bad}/{total} = {bad / total:.3%}; "
           f"homography on truth road points p95 {p95:.4f} px, max {h_err.max():.4f} px ({h_err.size} points)")
     assert bad / total < 0.01
-    assert p95 < 0.5
+    assert p95 < 0.01  # measured 0.0012 px: a few times the noise floor, so a 0.05 px error fails
     assert make_splits.run(MakeSplitsConfig(out=str(out960))) == 0  # verify needs dataset.json and the manifests
     assert verify.run(VerifyConfig(out=str(out960))) == 0
