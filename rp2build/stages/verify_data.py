@@ -55,6 +55,8 @@ import numpy as np
 import pyarrow as pa
 
 from rp2build.errors import Rp2Error
+from rp2build.geometry import rolling_shutter as rs
+from rp2build.geometry.camera import Intrinsics
 from rp2build.geometry.parallax import residual_flow, road_homography
 from rp2build.io.samples import decode_image, iter_sample_rows
 from rp2build.sources.records import ROAD_CLASSES
@@ -103,6 +105,10 @@ class PairGeometry:
         n_s: (3,) float64 unit road normal in the source optical frame (camera towards the road); d_s: metres.
         width, height: stored image size.
         row: the sample row it comes from (a road map may need more of it, e.g. rolling-shutter timing).
+        raw: the raw (distorted) intrinsics of the camera (``OUT/extract``'s calibration); None: not known.
+        shutter: per image ``(readout_direction, readout_duration_s, ω, v, o)`` (target, source) as the v2
+            columns store them (:func:`rp2build.geometry.rolling_shutter.cameras_from_sample`); ω, v, o in the
+            image's reference ``optical`` axes. None: a global-shutter pair.
     """
 
     K: np.ndarray
@@ -113,14 +119,45 @@ class PairGeometry:
     width: int
     height: int
     row: dict[str, Any] = dataclasses.field(default_factory=dict, repr=False, compare=False)
+    raw: Intrinsics | None = dataclasses.field(default=None, repr=False, compare=False)
+    shutter: tuple[tuple[Any, ...], tuple[Any, ...]] | None = dataclasses.field(default=None, repr=False,
+                                                                                 compare=False)  # fmt: skip
+
+    @property
+    def rolling(self) -> bool:
+        """True when either image was read out over a non-zero time (the exact road map applies)."""
+        return self.shutter is not None and any(float(s[1]) > 0.0 for s in self.shutter)
+
+    def cameras(self) -> tuple[rs.RollingShutterCamera, rs.RollingShutterCamera]:
+        """The two rolling-shutter cameras of this geometry (``world`` = the target's reference optical frame;
+        times relative to each image's reference time). Needs :attr:`raw` and :attr:`shutter`."""
+        if self.raw is None or self.shutter is None:
+            raise Rp2Error("rolling-shutter sample without the raw camera calibration (OUT/extract)")
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = self.R, self.T
+        return rs.cameras_from_sample(self.raw, M, self.shutter[0], self.shutter[1])
+
+    def plane_target(self) -> tuple[np.ndarray, float]:
+        """The road plane in the target's reference camera: ``n_t = R n_s``, ``d_t = d_s + n_t · T``."""
+        n_t = self.R @ self.n_s
+        return n_t, float(self.d_s + n_t @ self.T)
 
     @classmethod
-    def of_row(cls, row: dict[str, Any]) -> PairGeometry:
+    def of_row(cls, row: dict[str, Any], raw: Intrinsics | None = None) -> PairGeometry:
         M = np.asarray(row["target_from_source"], np.float64).reshape(4, 4)
+        shutter = None
+        if row.get("readout_direction_target") is not None and row.get("readout_direction_source") is not None:
+            shutter = tuple(
+                (int(row[f"readout_direction_{w}"]), float(row[f"readout_duration_{w}_s"] or 0.0),
+                 np.asarray(row[f"angular_velocity_{w}_radps"], np.float64),
+                 np.asarray(row[f"linear_velocity_{w}_mps"], np.float64),
+                 np.asarray(row[f"vehicle_origin_{w}_m"], np.float64))
+                for w in ("target", "source")
+            )  # fmt: skip
         return cls(
             K=np.asarray(row["intrinsics"], np.float64).reshape(3, 3), R=M[:3, :3].copy(), T=M[:3, 3].copy(),
             n_s=np.asarray(row["plane_normal_source"], np.float64), d_s=float(row["camera_height_source_m"]),
-            width=int(row["width"]), height=int(row["height"]), row=row,
+            width=int(row["width"]), height=int(row["height"]), row=row, raw=raw, shutter=shutter,
         )  # fmt: skip
 
 
@@ -132,8 +169,52 @@ def homography_warp(image_source: np.ndarray, g: PairGeometry) -> np.ndarray:
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)  # fmt: skip
 
 
+#: The rolling-shutter road map is evaluated exactly on a grid of this step (px) and interpolated between its
+#: nodes (bilinear; the map is smooth: measured <= 0.01 px from the exact map at 960 x 512, 20 m/s).
+MAP_STEP_PX = 4
+
+
+def rolling_shutter_map(g: PairGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """``q(p)`` in **stored** source pixels for every stored target pixel: ``(map_x, map_y)``, (H, W) float32.
+
+    The exact rolling-shutter road map of ``GEOMETRY.md`` (:func:`rp2build.geometry.rolling_shutter.road_map`)
+    of the cameras rebuilt from the stored columns with ``g``'s pair quantities (K, R, T, plane, motions), taken
+    to stored source pixels (``raw_to_stored_pixels`` with ``g.K``); ``H⁻¹ p`` where the ray misses the road
+    ahead (as ``image_source_warped`` is made). Evaluated on the :data:`MAP_STEP_PX` grid, interpolated.
+    """
+    W, Himg, s = g.width, g.height, MAP_STEP_PX
+    gu, gv = np.arange(0, W - 1 + s, s, dtype=np.float64), np.arange(0, Himg - 1 + s, s, dtype=np.float64)
+    vv, uu = np.meshgrid(gv, gu, indexing="ij")
+    uv = np.column_stack([uu.ravel(), vv.ravel()])
+    target, source = g.cameras()
+    n_t, d_t = g.plane_target()
+    rm = rs.road_map(target, source, g.K, uv, -n_t, -d_t)  # world = target reference optical: m = -n_t, e = -d_t
+    H = road_homography(g.K, g.K, g.R, g.T, g.n_s, g.d_s)
+    q = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(H).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = q[:, :2] / q[:, 2:3]
+    on = rm.on_road
+    q[on] = rs.raw_to_stored_pixels(g.raw, g.K, rm.uv_source_raw_px[on])
+    bad = ~np.all(np.isfinite(q), axis=1)
+    q[bad] = -1e4
+    nodes = q.reshape(gv.size, gu.size, 2).astype(np.float32)
+    pv, pu = np.mgrid[0:Himg, 0:W].astype(np.float32) / np.float32(s)
+    fine = cv2.remap(nodes, pu, pv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return fine[..., 0], fine[..., 1]
+
+
+def road_warp(image_source: np.ndarray, g: PairGeometry) -> np.ndarray:
+    """The road map the stored ``image_source_warped`` is made with: :func:`homography_warp` for a global-shutter
+    pair; for a rolling-shutter pair the stored source sampled at the exact road map
+    (:func:`rolling_shutter_map`; bilinear, zeros outside). (H, W[, C]) in, same shape and dtype out."""
+    if not g.rolling:
+        return homography_warp(image_source, g)
+    map_x, map_y = rolling_shutter_map(g)
+    return cv2.remap(image_source, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
 #: The road map every data check re-warps with (pluggable, see the module docstring).
-WARP: Callable[[np.ndarray, PairGeometry], np.ndarray] = homography_warp
+WARP: Callable[[np.ndarray, PairGeometry], np.ndarray] = road_warp
 
 
 def _rotation(axis: int, angle_rad: float) -> np.ndarray:
@@ -145,8 +226,12 @@ def _rotation(axis: int, angle_rad: float) -> np.ndarray:
 
 
 def _rotated(g: PairGeometry, Q: np.ndarray) -> PairGeometry:
-    """Both cameras rotated by ``Q`` on the car (a mounting error): ``R -> Q R Qᵀ``, ``T -> Q T``, ``n -> Q n``."""
-    return dataclasses.replace(g, R=Q @ g.R @ Q.T, T=Q @ g.T, n_s=Q @ g.n_s)
+    """Both cameras rotated by ``Q`` on the car (a mounting error): ``R -> Q R Qᵀ``, ``T -> Q T``, ``n -> Q n``;
+    under a rolling shutter the motions (ω, v, o in the optical axes) turn with the cameras."""
+    shutter = g.shutter
+    if shutter is not None:
+        shutter = tuple((d, r, Q @ w, Q @ v, Q @ o) for d, r, w, v, o in shutter)
+    return dataclasses.replace(g, R=Q @ g.R @ Q.T, T=Q @ g.T, n_s=Q @ g.n_s, shutter=shutter)
 
 
 def _with_K(g: PairGeometry, dfx: float = 1.0, dcx: float = 0.0, dcy: float = 0.0) -> PairGeometry:
@@ -283,9 +368,13 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
     away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
     pu, pv = u[a] + EDGE_INSIDE_PX * away[:, 0], v[a] + EDGE_INSIDE_PX * away[:, 1]
     X_t = np.column_stack([(pu - cx) / fx * z[a], (pv - cy) / fy * z[a], z[a]])
-    X_s = (X_t - g.T) @ g.R  # R^T (X_t - T)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        qu, qv = fx * X_s[:, 0] / X_s[:, 2] + cx, fy * X_s[:, 1] / X_s[:, 2] + cy
+    if g.rolling:
+        qu, qv, front = _source_pixels_rolling(g, np.column_stack([pu, pv]), X_t)
+    else:
+        X_s = (X_t - g.T) @ g.R  # R^T (X_t - T)
+        front = X_s[:, 2] > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            qu, qv = fx * X_s[:, 0] / X_s[:, 2] + cx, fy * X_s[:, 1] / X_s[:, 2] + cy
     blur_t = cv2.GaussianBlur(grey_t, (0, 0), EDGE_BLUR_PX)
     blur_s = cv2.GaussianBlur(grey_s, (0, 0), EDGE_BLUR_PX)
     err_static = np.zeros(a.size)
@@ -295,7 +384,7 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
             at_t = _sample(blur_t, pu + du, pv + dv)
             err_static += np.abs(at_t - _sample(blur_s, qu + du, qv + dv))
             err_still += np.abs(at_t - _sample(blur_s, pu + du, pv + dv))
-    ok = np.isfinite(qu) & np.isfinite(qv) & (X_s[:, 2] > 0) & (np.hypot(qu - pu, qv - pv) >= EDGE_MIN_FLOW_PX)
+    ok = np.isfinite(qu) & np.isfinite(qv) & front & (np.hypot(qu - pu, qv - pv) >= EDGE_MIN_FLOW_PX)
     ok &= (qu >= BORDER_PX) & (qu <= W - 1 - BORDER_PX) & (qv >= BORDER_PX) & (qv <= H - 1 - BORDER_PX)
     static = ok & (err_static < err_still)
     seg.edge_moving += int(a.size - static.sum())
@@ -312,6 +401,28 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
     seg.edge_points += int(a.size)
 
 
+def _pixel_times(g: PairGeometry, target: rs.RollingShutterCamera, uv: np.ndarray) -> np.ndarray:
+    """(N,) capture times (relative to the target's reference time) of stored target pixels: the times of the raw
+    pixels they were sampled from."""
+    return target.time_of_raw_pixels(rs.stored_to_raw_pixels(g.raw, g.K, uv))
+
+
+def _source_pixels_rolling(
+    g: PairGeometry, uv: np.ndarray, X_optical: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Stored source pixels of points seen at stored target pixels ``uv`` (N, 2), each ``X_optical`` (N, 3) in the
+    target camera **at that pixel's capture time** (how the ground truth stores them): the point taken to the
+    target's reference frame (the camera at its pixel's time, ``rays_at``), then its rolling-shutter capture by
+    the source (``solve_capture``). Returns ``(qu, qv, converged)``, each (N,)."""
+    target, source = g.cameras()
+    centres, rays = target.motion.rays_at(X_optical / X_optical[:, 2:3], _pixel_times(g, target, uv))
+    X = centres + X_optical[:, 2:3] * rays
+    cap = rs.solve_capture(source, X)
+    q = np.full((uv.shape[0], 2), np.nan)
+    q[cap.converged] = rs.raw_to_stored_pixels(g.raw, g.K, cap.uv_raw_px[cap.converged])
+    return q[:, 0], q[:, 1], cap.converged
+
+
 def _peak_shift(curve: np.ndarray) -> float:
     """The shift (metres) where a curve over :data:`LIDAR_SHIFTS_M` peaks (parabola through the top three)."""
     k = int(np.argmax(curve))
@@ -323,9 +434,9 @@ def _peak_shift(curve: np.ndarray) -> float:
     return float(LIDAR_SHIFTS_M[k])
 
 
-def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any) -> None:
+def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any, raw: Intrinsics | None = None) -> None:
     sid = str(row["sample_id"])
-    g = PairGeometry.of_row(row)
+    g = PairGeometry.of_row(row, raw)
     W, H = g.width, g.height
     img_t, img_s = decode_image(row["image_target"]), decode_image(row["image_source"])
     grey_t, grey_s = _grey(img_t), _grey(img_s)
@@ -340,6 +451,10 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any) 
         else:
             seg.road_heights.append(np.asarray(row["gt_height_m"], np.float64)[labelled_road])
 
+    if g.rolling and g.raw is None:
+        report.unchecked.append((sid, "data", "rolling-shutter sample without the raw camera calibration "
+                                              "(OUT/extract/.../segment.json): no exact road map"))  # fmt: skip
+        return
     _lidar_edges(row, g, grey_t, grey_s, seg)
 
     rr, cc = _road_pixels(row, W, H)
@@ -375,7 +490,9 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any) 
     u, v = np.asarray(row["gt_u_px"], np.float64), np.asarray(row["gt_v_px"], np.float64)
     h, gamma = np.asarray(row["gt_height_m"], np.float64), np.asarray(row["gt_gamma"], np.float64)
     pick = (h > OFFROAD_MIN_HEIGHT_M) & ~np.isin(label, DYNAMIC_CLASSES)
-    if np.any(pick):
+    if np.any(pick) and g.rolling:
+        _offroad_rolling(np.column_stack([u[pick], v[pick]]), gamma[pick], g, grey_t, grey_s, seg, config)
+    elif np.any(pick):
         pts = np.column_stack([u[pick], v[pick]])
         flow = residual_flow(pts, gamma[pick], g.K, g.T, g.d_s)
         w = pts + flow
@@ -390,6 +507,44 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any) 
             at_t = _sample(st, pts[ok, 0], pts[ok, 1])
             seg.offroad_flow.append(np.abs(at_t - _sample(sw, w[ok, 0], w[ok, 1])))
             seg.offroad_zero.append(np.abs(at_t - _sample(sw, pts[ok, 0], pts[ok, 1])))
+
+
+def _offroad_rolling(
+    pts: np.ndarray, gamma: np.ndarray, g: PairGeometry, grey_t: np.ndarray, grey_s: np.ndarray, seg: _Segment,
+    config: Any,
+) -> None:  # fmt: skip
+    """The off-road check of a rolling-shutter pair, with the exact model (``u_res`` is exact for a global
+    shutter only): the point of stored target pixel ``p_t`` and stored ``gamma`` (``Z = d* / (gamma + n* · K⁻¹
+    p̃)``, the plane in the target camera at the pixel's capture time) is captured by the source at ``q``; the
+    source there must match ``I_t(p_t)`` better than at ``q(p_t)``, the road map of ``p_t`` (gamma = 0: where
+    ``I_s^w(p_t)`` samples the source). Parallax: ``|q - q(p_t)|`` in stored source pixels."""
+    W, H = g.width, g.height
+    target, source = g.cameras()
+    offset = _pixel_times(g, target, pts)
+    w, v, o = g.shutter[0][2:]
+    A, b = rs.optical_ref_from_optical_at(w, v, o, offset)
+    n_t, d_t = g.plane_target()
+    n_star, d_star = np.einsum("nji,j->ni", A, n_t), d_t - b @ n_t  # the plane in the camera at each pixel's time
+    rays = np.column_stack([pts, np.ones(len(pts))]) @ np.linalg.inv(g.K).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = d_star / (gamma + np.einsum("ni,ni->n", n_star, rays))
+    qu, qv, ok = _source_pixels_rolling(g, pts, rays * z[:, None])
+    rm = rs.road_map(target, source, g.K, pts, -n_t, -d_t)
+    q0 = np.full(pts.shape, np.nan)
+    q0[rm.on_road] = rs.raw_to_stored_pixels(g.raw, g.K, rm.uv_source_raw_px[rm.on_road])
+    q = np.column_stack([qu, qv])
+    ok &= (z > 0) & rm.on_road & np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(q0), axis=1)
+    with np.errstate(invalid="ignore"):
+        ok &= np.linalg.norm(q - q0, axis=1) >= config.min_parallax_px
+        for p, size in ((q, (W, H)), (q0, (W, H)), (pts, (W, H))):
+            ok &= (p[:, 0] >= BORDER_PX) & (p[:, 0] <= size[0] - 1 - BORDER_PX)
+            ok &= (p[:, 1] >= BORDER_PX) & (p[:, 1] <= size[1] - 1 - BORDER_PX)
+    if not np.any(ok):
+        return
+    ss, st = cv2.blur(grey_s, (3, 3)), cv2.blur(grey_t, (3, 3))
+    at_t = _sample(st, pts[ok, 0], pts[ok, 1])
+    seg.offroad_flow.append(np.abs(at_t - _sample(ss, q[ok, 0], q[ok, 1])))
+    seg.offroad_zero.append(np.abs(at_t - _sample(ss, q0[ok, 0], q0[ok, 1])))
 
 
 def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
@@ -468,6 +623,12 @@ def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
                                                   f"tolerance {config.road_height_p95_m:g} m)")
 
 
+#: The v2 columns of each image's rolling-shutter model (:meth:`PairGeometry.of_row`).
+SHUTTER_COLUMNS = tuple(f"{c}_{w}{unit}" for w in ("target", "source") for c, unit in (
+    ("readout_direction", ""), ("readout_duration", "_s"), ("angular_velocity", "_radps"),
+    ("linear_velocity", "_mps"), ("vehicle_origin", "_m")))  # fmt: skip
+
+
 def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
     """Every data check of one shard (one segment); failures and not-checkable notes go to ``report``.
 
@@ -480,7 +641,7 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
             "sample_id", "intrinsics", "target_from_source", "plane_normal_source", "camera_height_source_m",
             "width", "height", "image_target", "image_source", "image_source_warped", "gt_u_px", "gt_v_px",
             "gt_depth_m", "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera",
-            "plane_source"]))  # fmt: skip
+            "plane_source", *SHUTTER_COLUMNS]))  # fmt: skip
     except (OSError, ValueError, KeyError, pa.ArrowException) as exc:  # the schema check names the defect
         report.unchecked.append((rel, "data", f"shard not readable for the data checks: {exc}"))
         return
@@ -490,10 +651,13 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
     keep = range(len(rows))
     if config.data_samples and len(rows) > config.data_samples:
         keep = sorted({int(i) for i in np.linspace(0, len(rows) - 1, config.data_samples).round()})
+    from rp2build.stages.verify import camera_calibrations  # verify imports this module
+
+    cameras = camera_calibrations(out, shard.parent.name, shard.stem)
     seg = _Segment()
     for i in keep:
         try:
-            _check_sample(rows[i], seg, report, config)
+            _check_sample(rows[i], seg, report, config, cameras.get(int(rows[i]["camera"])))
         except (Rp2Error, ValueError, KeyError, TypeError, cv2.error) as exc:  # named by the other checks too
             report.unchecked.append((str(rows[i].get("sample_id")), "data", f"cannot check: {exc}"))
     _conclude(where, seg, report, config)
