@@ -73,6 +73,9 @@ BORDER_PX = 4
 MIN_SIGNAL = 0.004
 #: A perturbation that changes the road error by less than this (relative) shows nothing: not checkable.
 MIN_SENSITIVITY = 1e-3
+#: Newton steps that find where the stored rolling-shutter warped source shows an off-road point (from
+#: ``p_t + u_res``, ~0.5 px off; the map is nearly affine locally, 3 steps leave < 1e-3 px).
+OFFROAD_NEWTON_STEPS = 3
 #: Fewest points a check needs in a segment.
 MIN_POINTS = 30
 #: LiDAR edge check: camera shifts along the optical axis scanned (metres; 0 must be the best, to tolerance).
@@ -491,7 +494,8 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any, 
     h, gamma = np.asarray(row["gt_height_m"], np.float64), np.asarray(row["gt_gamma"], np.float64)
     pick = (h > OFFROAD_MIN_HEIGHT_M) & ~np.isin(label, DYNAMIC_CLASSES)
     if np.any(pick) and g.rolling:
-        _offroad_rolling(np.column_stack([u[pick], v[pick]]), gamma[pick], g, grey_t, grey_s, seg, config)
+        stored_w = _grey(decode_image(row["image_source_warped"]))
+        _offroad_rolling(np.column_stack([u[pick], v[pick]]), gamma[pick], g, grey_t, stored_w, seg, config)
     elif np.any(pick):
         pts = np.column_stack([u[pick], v[pick]])
         flow = residual_flow(pts, gamma[pick], g.K, g.T, g.d_s)
@@ -509,17 +513,35 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any, 
             seg.offroad_zero.append(np.abs(at_t - _sample(sw, pts[ok, 0], pts[ok, 1])))
 
 
+def _newton_step(map_x: np.ndarray, map_y: np.ndarray, p: np.ndarray, qu: np.ndarray, qv: np.ndarray) -> np.ndarray:
+    """One Newton step towards ``map(p) = q`` for (N, 2) pixels ``p`` on a (H, W) map (central differences)."""
+
+    def at(m: np.ndarray, du: float, dv: float) -> np.ndarray:
+        return _sample(m, p[:, 0] + du, p[:, 1] + dv)
+
+    ru, rv = qu - at(map_x, 0.0, 0.0), qv - at(map_y, 0.0, 0.0)
+    a11, a12 = 0.5 * (at(map_x, 1.0, 0.0) - at(map_x, -1.0, 0.0)), 0.5 * (at(map_x, 0.0, 1.0) - at(map_x, 0.0, -1.0))
+    a21, a22 = 0.5 * (at(map_y, 1.0, 0.0) - at(map_y, -1.0, 0.0)), 0.5 * (at(map_y, 0.0, 1.0) - at(map_y, 0.0, -1.0))
+    det = a11 * a22 - a12 * a21
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.column_stack([(a22 * ru - a12 * rv) / det, (a11 * rv - a21 * ru) / det])
+
+
 def _offroad_rolling(
-    pts: np.ndarray, gamma: np.ndarray, g: PairGeometry, grey_t: np.ndarray, grey_s: np.ndarray, seg: _Segment,
+    pts: np.ndarray, gamma: np.ndarray, g: PairGeometry, grey_t: np.ndarray, stored_w: np.ndarray, seg: _Segment,
     config: Any,
 ) -> None:  # fmt: skip
     """The off-road check of a rolling-shutter pair, with the exact model (``u_res`` is exact for a global
-    shutter only): the point of stored target pixel ``p_t`` and stored ``gamma`` (``Z = d* / (gamma + n* · K⁻¹
-    p̃)``, the plane in the target camera at the pixel's capture time) is captured by the source at ``q``; the
-    source there must match ``I_t(p_t)`` better than at ``q(p_t)``, the road map of ``p_t`` (gamma = 0: where
-    ``I_s^w(p_t)`` samples the source). Parallax: ``|q - q(p_t)|`` in stored source pixels."""
+    shutter only, ~0.5 px off under a rolling shutter).
+
+    The point of stored target pixel ``p_t`` and stored ``gamma`` (``Z = d* / (gamma + n* · K⁻¹ p̃)``, the plane
+    in the target camera at the pixel's capture time) is captured by the source at ``q``; the stored warped
+    source shows it where the road map reaches ``q``: ``p_w`` with ``q(p_w) = q``, solved by Newton steps on the
+    road map (:func:`rolling_shutter_map`) from ``p_t + u_res``. Then as for a global shutter: ``I_s^w`` at
+    ``p_w`` must match ``I_t(p_t)`` better than at ``p_t``.
+    """
     W, H = g.width, g.height
-    target, source = g.cameras()
+    target, _ = g.cameras()
     offset = _pixel_times(g, target, pts)
     w, v, o = g.shutter[0][2:]
     A, b = rs.optical_ref_from_optical_at(w, v, o, offset)
@@ -528,23 +550,24 @@ def _offroad_rolling(
     rays = np.column_stack([pts, np.ones(len(pts))]) @ np.linalg.inv(g.K).T
     with np.errstate(divide="ignore", invalid="ignore"):
         z = d_star / (gamma + np.einsum("ni,ni->n", n_star, rays))
+    front = np.isfinite(z) & (z > 0)
+    pts, rays, z = pts[front], rays[front], z[front]
     qu, qv, ok = _source_pixels_rolling(g, pts, rays * z[:, None])
-    rm = rs.road_map(target, source, g.K, pts, -n_t, -d_t)
-    q0 = np.full(pts.shape, np.nan)
-    q0[rm.on_road] = rs.raw_to_stored_pixels(g.raw, g.K, rm.uv_source_raw_px[rm.on_road])
-    q = np.column_stack([qu, qv])
-    ok &= (z > 0) & rm.on_road & np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(q0), axis=1)
+    map_x, map_y = rolling_shutter_map(g)
+    p = pts + residual_flow(pts, gamma[front], g.K, g.T, g.d_s)
+    for _ in range(OFFROAD_NEWTON_STEPS):
+        p = p + _newton_step(map_x, map_y, p, qu, qv)
     with np.errstate(invalid="ignore"):
-        ok &= np.linalg.norm(q - q0, axis=1) >= config.min_parallax_px
-        for p, size in ((q, (W, H)), (q0, (W, H)), (pts, (W, H))):
-            ok &= (p[:, 0] >= BORDER_PX) & (p[:, 0] <= size[0] - 1 - BORDER_PX)
-            ok &= (p[:, 1] >= BORDER_PX) & (p[:, 1] <= size[1] - 1 - BORDER_PX)
+        ok &= np.all(np.isfinite(p), axis=1) & (np.linalg.norm(p - pts, axis=1) >= config.min_parallax_px)
+        for c in (p, pts):
+            ok &= (c[:, 0] >= BORDER_PX) & (c[:, 0] <= W - 1 - BORDER_PX)
+            ok &= (c[:, 1] >= BORDER_PX) & (c[:, 1] <= H - 1 - BORDER_PX)
     if not np.any(ok):
         return
-    ss, st = cv2.blur(grey_s, (3, 3)), cv2.blur(grey_t, (3, 3))
+    sw, st = cv2.blur(stored_w, (3, 3)), cv2.blur(grey_t, (3, 3))
     at_t = _sample(st, pts[ok, 0], pts[ok, 1])
-    seg.offroad_flow.append(np.abs(at_t - _sample(ss, q[ok, 0], q[ok, 1])))
-    seg.offroad_zero.append(np.abs(at_t - _sample(ss, q0[ok, 0], q0[ok, 1])))
+    seg.offroad_flow.append(np.abs(at_t - _sample(sw, p[ok, 0], p[ok, 1])))
+    seg.offroad_zero.append(np.abs(at_t - _sample(sw, pts[ok, 0], pts[ok, 1])))
 
 
 def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
