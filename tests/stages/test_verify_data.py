@@ -23,6 +23,23 @@ def clean(synth_root, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def rs_clean(tmp_path_factory):
+    """The same two segments with the real FRONT rolling shutter (the synthetic default): ``image_source_warped``
+    made with the exact rolling-shutter road map, which one H misses by pixels; the data checks must judge these
+    rows with the rolling-shutter model."""
+    from tests.stages.conftest import make_synth_root
+
+    root = make_synth_root(tmp_path_factory, "rs", global_shutter=False)
+    out = copy_out(built(root, tmp_path_factory), tmp_path_factory.mktemp("verify_data_rs") / "out")
+    assert make_splits.run(MakeSplitsConfig(out=str(out))) == 0
+    return out
+
+
+#: The clean builds: global shutter (the default root) and rolling shutter.
+SHUTTERS = {"global": "clean", "rolling": "rs_clean"}
+
+
 def _segments(out):
     return [f"{s.parent.name}/{s.stem}" for s in shards(out)]
 
@@ -32,7 +49,9 @@ def _data_failures(out):
     return report, {(where, check) for where, check, _ in report.failures if check.startswith("data")}
 
 
-def test_the_clean_build_passes_every_data_check(clean):
+@pytest.mark.parametrize("shutter", sorted(SHUTTERS))
+def test_the_clean_build_passes_every_data_check(shutter, request):
+    clean = request.getfixturevalue(SHUTTERS[shutter])
     report, failed = _data_failures(clean)
     assert report.ok, report.text(clean)
     assert not failed
@@ -40,8 +59,8 @@ def test_the_clean_build_passes_every_data_check(clean):
                 "data: labelled road |height| p95 (m)", "data: road error warped / unwarped"):  # fmt: skip
         assert key in report.worst
     assert "data: LiDAR depth edges, best camera shift |m|" in report.worst
-    # Measured: stored / best perturbed 0.989, off-road 0.42, road |height| p95 0.006 m, warped / unwarped 0.30,
-    # LiDAR edges best camera shift 0.028 m.
+    # Measured (global / rolling shutter): stored / best perturbed 0.989 / 0.985, off-road 0.42 / 0.40, road
+    # |height| p95 0.006 / 0.006 m, warped / unwarped 0.30 / 0.31, LiDAR edges best camera shift 0.028 / 0.025 m.
     assert report.worst["data: photometric, stored error / best perturbed"][0] < 1.0
     assert report.worst["data: off-road error at p_t + u_res / at p_t"][0] < 0.6
     # The validation segment has no labels: its plane check is not checkable, and says so.
@@ -59,8 +78,11 @@ CORRUPTIONS = {
 }
 
 
+@pytest.mark.parametrize("shutter", sorted(SHUTTERS))
 @pytest.mark.parametrize("name", sorted(CORRUPTIONS))
-def test_a_consistent_corruption_fails_naming_segment_and_check(name, clean, tmp_path):
+def test_a_consistent_corruption_fails_naming_segment_and_check(name, shutter, request, tmp_path):
+    """Rolling-shutter rows are rebuilt with the exact road map of the corrupted values (``corrupt.rewrite``)."""
+    clean = request.getfixturevalue(SHUTTERS[shutter])
     change, check = CORRUPTIONS[name]
     out = copy_out(clean, tmp_path / "out")
     for shard in shards(out):
@@ -70,6 +92,7 @@ def test_a_consistent_corruption_fails_naming_segment_and_check(name, clean, tmp
         assert (segment, check) in failed, (name, sorted(failed))
     # The identities still hold: it is the data checks that catch it.
     assert not {c for _, c, _ in report.failures} & {"homography", "plane", "residual_flow", "gamma"}
+    report.max_failures = len(report.failures)  # the rolling-shutter build also fails other checks of the rows
     text = report.text(out)
     assert f"{_segments(out)[0]}: {check}:" in text and "FAILED" in text
 
