@@ -92,6 +92,10 @@ EDGE_MIN_SENSITIVITY = 3.0
 EDGE_MIN_FLOW_PX = 2.0
 #: Static test of an edge: its patch is centred this far inside the near object (px from the contour point).
 EDGE_INSIDE_PX = 4.0
+#: Fewest static depth-edge points the LiDAR edge check needs in a segment: the peak of fewer wanders by ~0.1 m
+#: (measured -0.13 m on 114 and -0.05 m on 128 edge points of clean 3-sample rolling / global-shutter builds; 0.01
+#: to 0.09 m on the 167 to 381 of the 7- and 8-sample segments of the clean test and mini builds).
+EDGE_MIN_POINTS = 150
 #: Gaussian blur of I_t before its gradient is taken (px).
 EDGE_BLUR_PX = 0.8
 #: The gradient-magnitude curve over the shifts must rise by this fraction of its peak, or it shows no edge.
@@ -609,9 +613,10 @@ def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
                                                    "gamma does not explain the images")
 
     # LiDAR depth edges on image edges.
-    if seg.edge_points < MIN_POINTS:
+    if seg.edge_points < EDGE_MIN_POINTS:
         report.unchecked.append((where, "data_lidar_edges", f"{seg.edge_points} static LiDAR depth-edge points with "
-                                                            f">= {EDGE_MIN_SENSITIVITY:g} px/m (need {MIN_POINTS}; "
+                                                            f">= {EDGE_MIN_SENSITIVITY:g} px/m (need "
+                                                            f"{EDGE_MIN_POINTS}; "
                                                             f"{seg.edge_moving} left out as moving or not telling)"))
     else:
         curve = seg.edge_scores / seg.edge_points
