@@ -36,9 +36,19 @@ A segment (or sample) with too little texture or motion for a check is "not chec
 (``Report.unchecked``), never passed silently.
 
 Convention: the road map of a pair is one pluggable function, :data:`WARP` (``warp(image_source, geometry)``
--> the warped source, ``I_s^w(p) = I_s(q(p))``); the default is the global-shutter homography warp, the map the
-stored ``image_source_warped`` is made with. Replace it (``verify_data.WARP = f``) with the exact rolling-shutter
-road map when the samples are made with it; every check here goes through it.
+-> the warped source, ``I_s^w(p) = I_s(q(p))``); the default, :func:`road_warp`, is the map the stored
+``image_source_warped`` is made with: the homography warp for a global-shutter pair, the exact rolling-shutter
+road map for a rolling-shutter one; every check here goes through it.
+
+Rolling shutter (``GEOMETRY.md``): a rolling-shutter row is judged with the rolling-shutter model, rebuilt from
+its v2 columns (readout direction and duration, ω, v, o of each image) and the camera's raw calibration
+(``OUT/extract/<split>/<segment>/segment.json``; without it the row is not checkable). The perturbations act on
+the pair quantities (K, R, T, the plane; a rotation also turns the motions) and the exact map of the perturbed
+cameras re-warps the stored source (sampled at the stored-source pixel of ``q(p)``). ``data_offroad`` looks for
+the point of ``(p_t, gamma)`` where the stored warped source really shows it (``u_res`` is exact for a global
+shutter only), and the edge filter maps its patches into the source with the cameras at their capture times.
+Measured on the clean 2-segment 240 x 128 builds (global / rolling shutter): stored / best perturbed 0.989 /
+0.985, off-road ratio 0.42 / 0.40, LiDAR edges |shift| 0.028 / 0.025 m.
 """
 
 from __future__ import annotations

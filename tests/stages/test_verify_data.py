@@ -24,14 +24,18 @@ def clean(synth_root, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def rs_clean(tmp_path_factory):
-    """The same two segments with the real FRONT rolling shutter (the synthetic default): ``image_source_warped``
-    made with the exact rolling-shutter road map, which one H misses by pixels; the data checks must judge these
-    rows with the rolling-shutter model."""
+def rs_root(tmp_path_factory):
+    """The same two segments with the real FRONT rolling shutter (the synthetic default)."""
     from tests.stages.conftest import make_synth_root
 
-    root = make_synth_root(tmp_path_factory, "rs", global_shutter=False)
-    out = copy_out(built(root, tmp_path_factory), tmp_path_factory.mktemp("verify_data_rs") / "out")
+    return make_synth_root(tmp_path_factory, "rs", global_shutter=False)
+
+
+@pytest.fixture(scope="module")
+def rs_clean(rs_root, tmp_path_factory):
+    """The rolling-shutter build: ``image_source_warped`` made with the exact rolling-shutter road map, which one H
+    misses by pixels; the data checks must judge these rows with the rolling-shutter model."""
+    out = copy_out(built(rs_root, tmp_path_factory), tmp_path_factory.mktemp("verify_data_rs") / "out")
     assert make_splits.run(MakeSplitsConfig(out=str(out))) == 0
     return out
 
@@ -156,6 +160,24 @@ def test_data_checks_can_be_turned_off(clean, tmp_path):
     shutil.rmtree(out)
 
 
+def _pose_time_offset(root, tmp_path_factory):
+    from rp2build.stages import build_samples
+    from tests.stages.samples_helpers import build_config, staged
+
+    out = copy_out(staged(root, tmp_path_factory), tmp_path_factory.mktemp("offset") / "out")
+    for unit in sorted((out / "extract").glob("*/*")):
+        if unit.is_dir():
+            corrupt.offset_pose_times(unit, 0.020)
+    assert build_samples.run(build_config(out)) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def rs_pose_time_offset(rs_root, tmp_path_factory):
+    """As :func:`pose_time_offset` on the rolling-shutter root (every image's reference pose 20 ms late)."""
+    return _pose_time_offset(rs_root, tmp_path_factory)
+
+
 @pytest.fixture(scope="module")
 def pose_time_offset(synth_root, tmp_path_factory):
     """The clean build with the camera-time poses of every image taken 20 ms late (extract's poses.parquet
@@ -178,14 +200,19 @@ def _lidar_shifts(report):
             if check == "data_lidar_edges"}  # fmt: skip
 
 
-def test_a_pose_time_offset_fails_the_lidar_edge_check(clean, pose_time_offset, capsys):
+@pytest.mark.parametrize("shutter", sorted(SHUTTERS))
+def test_a_pose_time_offset_fails_the_lidar_edge_check(shutter, request, capsys):
+    clean = request.getfixturevalue(SHUTTERS[shutter])
+    pose_time_offset = request.getfixturevalue({"global": "pose_time_offset", "rolling": "rs_pose_time_offset"}[
+        shutter])  # fmt: skip
     clean_report, _ = _data_failures(clean)
     noise_m = clean_report.worst["data: LiDAR depth edges, best camera shift |m|"][0]
     report, failed = _data_failures(pose_time_offset)
     shifts = _lidar_shifts(report)
     with capsys.disabled():
-        print(f"\nLiDAR edge check, best camera shift: clean build |shift| <= {noise_m:.3f} m; 20 ms pose-time "
-              f"offset: {', '.join(f'{w.split(chr(47))[0]} {s:+.3f} m' for w, s in sorted(shifts.items()))} "
+        print(f"\nLiDAR edge check ({shutter} shutter), best camera shift: clean build |shift| <= {noise_m:.3f} m; "
+              f"20 ms pose-time offset: "
+              f"{', '.join(f'{w.split(chr(47))[0]} {s:+.3f} m' for w, s in sorted(shifts.items()))} "
               f"(tolerance {VerifyConfig.lidar_shift_tol_m:g} m)")
     # Measured: clean 0.028 m (training) / 0.006 m (validation); offset +0.194 / +0.192 m (0.2 m expected).
     assert noise_m < VerifyConfig.lidar_shift_tol_m / 2
