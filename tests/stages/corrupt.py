@@ -52,9 +52,10 @@ def _rolling(row: dict) -> bool:
 
 
 def _warp_rolling(src: np.ndarray, raw, K: np.ndarray, M: np.ndarray, n_t: np.ndarray, d_t: float,
-                  motion: dict) -> np.ndarray:  # fmt: skip
+                  motion: dict) -> tuple[np.ndarray, float]:  # fmt: skip
     """The stored source warped by the exact rolling-shutter road map of the (corrupted) values, as a builder with
-    that bug makes ``image_source_warped``: ``q(p)`` on the road ahead, ``H⁻¹ p`` elsewhere.
+    that bug makes ``image_source_warped``: ``q(p)`` on the road ahead, ``H⁻¹ p`` elsewhere. Returns the warped
+    image and the largest deviation of H from the map (``homography_max_deviation_px``).
 
     This one map is not written out here: it is ``rp2build.geometry.rolling_shutter.road_map`` (ray at the pixel's
     time, plane, fixed-point source capture through the lens model), tested on its own against the synthetic
@@ -75,10 +76,17 @@ def _warp_rolling(src: np.ndarray, raw, K: np.ndarray, M: np.ndarray, n_t: np.nd
     H = _homography(K, M[:3, :3], M[:3, 3], M[:3, :3].T @ n_t, float(d_t - n_t @ M[:3, 3]))
     q = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(H).T
     q = q[:, :2] / q[:, 2:3]
+    by_h = q.copy()
     q[rm.on_road] = rs.raw_to_stored_pixels(raw, K, rm.uv_source_raw_px[rm.on_road])
+    # The stored homography_max_deviation_px: |H⁻¹ p - q(p)| over road pixels whose both maps land in the image.
+    dev = np.linalg.norm(by_h - q, axis=1)
+    sel = rm.on_road & np.isfinite(dev)
+    for c in (q, by_h):
+        sel &= (c[:, 0] >= -0.5) & (c[:, 0] <= W - 0.5) & (c[:, 1] >= -0.5) & (c[:, 1] <= Himg - 0.5)
     q[~np.all(np.isfinite(q), axis=1)] = -1e4
     mx, my = q[:, 0].reshape(Himg, W).astype(np.float32), q[:, 1].reshape(Himg, W).astype(np.float32)
-    return cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    warped = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return warped, float(dev[sel].max()) if np.any(sel) else 0.0
 
 
 def rewrite(row: dict, K: np.ndarray, R: np.ndarray, T: np.ndarray, n_t: np.ndarray, d_t: float,
@@ -115,7 +123,7 @@ def rewrite(row: dict, K: np.ndarray, R: np.ndarray, T: np.ndarray, n_t: np.ndar
     if _rolling(row):
         if raw is None:
             raise ValueError("a rolling-shutter row needs the raw camera calibration to be re-warped")
-        warped = _warp_rolling(src, raw, K, M, n_t, d_t, motion)
+        warped, deviation = _warp_rolling(src, raw, K, M, n_t, d_t, motion)
     else:
         warped = cv2.warpPerspective(src, H, (W, Himg), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                      borderValue=0)  # fmt: skip
@@ -149,6 +157,8 @@ def rewrite(row: dict, K: np.ndarray, R: np.ndarray, T: np.ndarray, n_t: np.ndar
     depth = X[idx, 2]
 
     out = dict(row)
+    if _rolling(row):
+        out["homography_max_deviation_px"] = deviation
     out.update({k: np.asarray(v, np.float64) for k, v in motion.items() if k.startswith(
         ("angular_velocity_", "linear_velocity_", "vehicle_origin_")) and v is not None})  # fmt: skip
     out.update({
