@@ -63,6 +63,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from rp2build.errors import Rp2Error
 from rp2build.geometry import rolling_shutter as rs
@@ -675,11 +676,12 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
     rel = shard.relative_to(out).as_posix()
     where = f"{shard.parent.name}/{shard.stem}"
     try:
-        rows = list(iter_sample_rows(shard, columns=[
+        present = set(pq.read_schema(shard).names)  # a v1 shard has no shutter columns: a global-shutter pair
+        rows = list(iter_sample_rows(shard, columns=[c for c in [
             "sample_id", "intrinsics", "target_from_source", "plane_normal_source", "camera_height_source_m",
             "width", "height", "image_target", "image_source", "image_source_warped", "gt_u_px", "gt_v_px",
             "gt_depth_m", "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera",
-            "plane_source", *SHUTTER_COLUMNS]))  # fmt: skip
+            "plane_source", *SHUTTER_COLUMNS] if c in present]))  # fmt: skip
     except (OSError, ValueError, KeyError, pa.ArrowException) as exc:  # the schema check names the defect
         report.unchecked.append((rel, "data", f"shard not readable for the data checks: {exc}"))
         return
