@@ -18,7 +18,6 @@ hundred metres of the car); every pose is float64 ``world_from_vehicle``.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import heapq
 import statistics
@@ -32,60 +31,54 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.fs as pafs
-import pyarrow.parquet as pq
 
 from rp2build.config import ExtractConfig, config_as_dict
-from rp2build.errors import ConfigError, InputError, StageError
-from rp2build.geometry import rolling_shutter as rs
+from rp2build.errors import ConfigError, StageError
 from rp2build.geometry.camera import Intrinsics, normalize_pixels, project_distorted, undistort_normalized
 from rp2build.geometry.frames import CAM_FROM_OPTICAL, invert_rigid
-from rp2build.io.atomic import atomic_path, mark_done, reset_unit, write_json
+from rp2build.io.atomic import mark_done, reset_unit, write_json
 from rp2build.io.boxes import write_boxes
 from rp2build.io.provenance import Provenance, current_marker, file_fingerprint, invalidate, stage_fields
 from rp2build.plan import INVALID_POSE, NO_LIDAR, merge_plans, nearest_labelled, plan_pairs, segment_phase
 from rp2build.progress import tqdm
-from rp2build.records import CAMERA_NAMES, CameraCalibration, FrameStats, LidarCalibration, LidarPoints
+from rp2build.records import CameraCalibration, FrameStats, LidarPoints
 from rp2build.runner import SegmentTask, run_segments
 from rp2build.scenes import SegmentFeatures
 from rp2build.sources import waymo_schema as ws
 from rp2build.sources.boxes import read_lidar_boxes
 
+# Re-exported: the unit's tables and writers and the self-check live in their own modules.
+from rp2build.stages.extract_check import (  # noqa: F401
+    _TOP,
+    _check_frames,
+    _pose_or_none,
+    image_camera,
+    projection_check,
+    projection_offsets,
+)
+from rp2build.stages.extract_tables import (  # noqa: F401
+    _ZSTD_LEVEL,
+    IMAGES_PER_ROW_GROUP,
+    IMAGES_SCHEMA,
+    LIDAR_FRAMES_PER_ROW_GROUP,
+    LIDAR_SCHEMA,
+    POSES_SCHEMA,
+    _calibration_dict,
+    _images_table,
+    _ImageTiming,
+    _KeptLidar,
+    _lidar_calibration_dict,
+    _lidar_table,
+    _LidarSpill,
+    _list_array,
+    _poses_table,
+    _RowGroupWriter,
+    _write_parquet,
+)
+
 STAGE = "extract"
 #: Waymo object type PEDESTRIAN of the ``stats`` counts.
 PEDESTRIAN = 2
-#: Frames per row group of ``lidar.parquet`` and images per row group of ``images.parquet``.
-LIDAR_FRAMES_PER_ROW_GROUP = 8
-IMAGES_PER_ROW_GROUP = 64
-_ZSTD_LEVEL = 3
-
-POSES_SCHEMA = pa.schema(
-    [
-        ("timestamp_us", pa.int64()),
-        ("camera", pa.int8()),
-        ("world_from_vehicle", pa.list_(pa.float64(), 16)),
-        ("camera_world_from_vehicle", pa.list_(pa.float64(), 16)),
-        ("pose_timestamp_s", pa.float64()),
-        ("speed_mps", pa.float32()),
-        # The image's motion and readout timing (rolling shutter; null for frames no pair uses).
-        ("linear_velocity_mps", pa.list_(pa.float64(), 3)),  # vehicle origin, world axes
-        ("angular_velocity_radps", pa.list_(pa.float64(), 3)),  # vehicle axes
-        ("shutter_s", pa.float64()),
-        ("trigger_time_s", pa.float64()),  # absolute, seconds (Waymo camera_trigger_time)
-        ("readout_done_time_s", pa.float64()),  # absolute, seconds (Waymo camera_readout_done_time)
-    ]
-)
-IMAGES_SCHEMA = pa.schema([("timestamp_us", pa.int64()), ("camera", pa.int8()), ("jpeg", pa.binary())])
-LIDAR_SCHEMA = pa.schema(
-    [
-        ("timestamp_us", pa.int64()),
-        ("labelled", pa.bool_()),
-        ("points_vehicle", pa.list_(pa.float32())),
-        ("label", pa.list_(pa.int8())),
-        ("laser", pa.list_(pa.int8())),
-        ("return_index", pa.list_(pa.int8())),  # LiDAR return, 1 or 2
-    ]
-)
-
 
 def stage_dir(out: str | Path) -> Path:
     """``OUT/extract``."""
@@ -259,50 +252,6 @@ def _lidar_timestamps(segment: Any, lasers: Sequence[int]) -> set[int]:
     return have or set()
 
 
-def _pose_or_none(value: Any) -> np.ndarray | None:
-    if value is None:
-        return None
-    pose = np.asarray(value[0] if isinstance(value, tuple) else value, dtype=np.float64)
-    return pose if pose.shape == (4, 4) and np.all(np.isfinite(pose)) else None
-
-
-@dataclass
-class _KeptLidar:
-    labelled: bool
-    points: np.ndarray  # (N, 3) float32, vehicle
-    label: np.ndarray  # (N,) int8
-    laser: np.ndarray  # (N,) int8
-    return_index: np.ndarray  # (N,) int8, 1 or 2
-
-
-def _calibration_dict(cal: CameraCalibration) -> dict[str, Any]:
-    return {
-        "camera": int(cal.camera),
-        "f_u_px": float(cal.f_u_px),
-        "f_v_px": float(cal.f_v_px),
-        "c_u_px": float(cal.c_u_px),
-        "c_v_px": float(cal.c_v_px),
-        "distortion": [float(x) for x in np.asarray(cal.distortion, dtype=np.float64)],
-        "vehicle_from_cam": [float(x) for x in np.asarray(cal.vehicle_from_cam, dtype=np.float64).reshape(16)],
-        "width_px": int(cal.width_px),
-        "height_px": int(cal.height_px),
-        "rolling_shutter_direction": int(cal.rolling_shutter_direction),
-        # Only for lenses other than plumb_bob (MCAP rational_polynomial, equidistant).
-        **({"distortion_model": cal.distortion_model} if cal.distortion_model != "plumb_bob" else {}),
-    }
-
-
-def _lidar_calibration_dict(cal: LidarCalibration) -> dict[str, Any]:
-    incl = cal.beam_inclinations_rad
-    return {
-        "laser": int(cal.laser),
-        "vehicle_from_lidar": [float(x) for x in np.asarray(cal.vehicle_from_lidar, dtype=np.float64).reshape(16)],
-        "beam_inclination_min_rad": float(cal.beam_inclination_min_rad),
-        "beam_inclination_max_rad": float(cal.beam_inclination_max_rad),
-        "beam_inclinations_rad": None if incl is None else [float(x) for x in np.asarray(incl, dtype=np.float64)],
-    }
-
-
 def _file_exists(path: str) -> bool:
     try:
         if "://" in path:
@@ -353,191 +302,6 @@ def provenance(segment: Any, config: ExtractConfig, split: str) -> Provenance:
     return Provenance(config=fields, inputs={"root": str(getattr(segment, "root", "")), "files": files})
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Writing
-# ----------------------------------------------------------------------------------------------------------
-
-
-def _write_parquet(path: Path, table: pa.Table, row_group_size: int, **kwargs: Any) -> int:
-    """Write ``table`` atomically (temp name, then rename); returns the file size in bytes."""
-    with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, row_group_size=max(1, row_group_size), write_statistics=True, **kwargs)
-    return path.stat().st_size
-
-
-def _poses_table(
-    stamps: Sequence[int],
-    cameras: Sequence[int],
-    vehicle_poses: Mapping[int, np.ndarray],
-    camera_poses: Mapping[int, Mapping[int, Any]],
-    velocities: Mapping[int, Mapping[int, np.ndarray]],
-    timing: Mapping[tuple[int, int], _ImageTiming] | None = None,
-) -> pa.Table:
-    cols: dict[str, list] = {name: [] for name in POSES_SCHEMA.names}
-    for t in stamps:
-        vehicle = np.asarray(vehicle_poses[t], dtype=np.float64).reshape(16)
-        for cam in cameras:
-            entry = camera_poses[cam].get(t)
-            pose = None if entry is None else np.asarray(entry[0] if isinstance(entry, tuple) else entry)
-            pose_ts = entry[1] if isinstance(entry, tuple) else None
-            vel = velocities[cam].get(t)
-            cols["timestamp_us"].append(int(t))
-            cols["camera"].append(int(cam))
-            cols["world_from_vehicle"].append(vehicle.tolist())
-            cols["camera_world_from_vehicle"].append(None if pose is None else pose.reshape(16).astype(float).tolist())
-            cols["pose_timestamp_s"].append(None if pose_ts is None else float(pose_ts))
-            cols["speed_mps"].append(None if vel is None else float(np.linalg.norm(vel)))
-            tm = (timing or {}).get((int(t), int(cam)))
-            cols["linear_velocity_mps"].append(None if tm is None else tm.linear_velocity_mps.tolist())
-            cols["angular_velocity_radps"].append(None if tm is None else tm.angular_velocity_radps.tolist())
-            cols["shutter_s"].append(None if tm is None else tm.shutter_s)
-            cols["trigger_time_s"].append(None if tm is None else tm.trigger_time_s)
-            cols["readout_done_time_s"].append(None if tm is None else tm.readout_done_time_s)
-    return pa.table({k: pa.array(v, type=POSES_SCHEMA.field(k).type) for k, v in cols.items()}, schema=POSES_SCHEMA)
-
-
-def _images_table(images: Mapping[tuple[int, int], bytes]) -> pa.Table:
-    keys = sorted(images)
-    return pa.table(
-        {
-            "timestamp_us": pa.array([t for t, _ in keys], pa.int64()),
-            "camera": pa.array([c for _, c in keys], pa.int8()),
-            "jpeg": pa.array([images[k] for k in keys], pa.binary()),
-        },
-        schema=IMAGES_SCHEMA,
-    )
-
-
-def _list_array(arrays: Sequence[np.ndarray], value_type: pa.DataType) -> pa.Array:
-    lengths = np.array([a.size for a in arrays], dtype=np.int64)
-    offsets = np.zeros(len(arrays) + 1, dtype=np.int32 if lengths.sum() < 2**31 else np.int64)
-    np.cumsum(lengths, out=offsets[1:])
-    values = np.concatenate(arrays) if arrays else np.zeros(0)
-    flat = pa.array(values.astype(value_type.to_pandas_dtype(), copy=False), type=value_type)
-    if offsets.dtype == np.int64:
-        return pa.LargeListArray.from_arrays(pa.array(offsets), flat).cast(pa.list_(value_type))
-    return pa.ListArray.from_arrays(pa.array(offsets), flat)
-
-
-def _lidar_table(kept: Mapping[int, _KeptLidar]) -> pa.Table:
-    stamps = sorted(kept)
-    frames = [kept[t] for t in stamps]
-    return pa.table(
-        {
-            "timestamp_us": pa.array(stamps, pa.int64()),
-            "labelled": pa.array([f.labelled for f in frames], pa.bool_()),
-            "points_vehicle": _list_array([f.points.reshape(-1) for f in frames], pa.float32()),
-            "label": _list_array([f.label for f in frames], pa.int8()),
-            "laser": _list_array([f.laser for f in frames], pa.int8()),
-            "return_index": _list_array([f.return_index for f in frames], pa.int8()),
-        },
-        schema=LIDAR_SCHEMA,
-    )
-
-
-class _RowGroupWriter:
-    """Rows written to a Parquet file ``rows_per_group`` at a time (memory: one row group), atomically.
-
-    Use as a context manager; the file gets its final name when the block ends without error.
-    """
-
-    def __init__(self, path: Path, schema: pa.Schema, rows_per_group: int, **kwargs: Any):
-        self.path, self.schema, self.rows_per_group, self.kwargs = path, schema, rows_per_group, kwargs
-        self.rows = 0
-        self._pending: list[pa.Table] = []
-        self._pending_rows = 0
-        self._writer: pq.ParquetWriter | None = None
-
-    def __enter__(self) -> _RowGroupWriter:
-        self._atomic = atomic_path(self.path)
-        self._writer = pq.ParquetWriter(self._atomic.__enter__(), self.schema, write_statistics=True, **self.kwargs)
-        return self
-
-    def add(self, table: pa.Table) -> None:
-        self._pending.append(table)
-        self._pending_rows += table.num_rows
-        if self._pending_rows >= self.rows_per_group:
-            self._flush()
-
-    def _flush(self) -> None:
-        if self._pending:
-            table = pa.concat_tables(self._pending)
-            self._writer.write_table(table, row_group_size=self.rows_per_group)
-            self.rows += table.num_rows
-            self._pending, self._pending_rows = [], 0
-
-    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-        try:
-            if exc_type is None:
-                self._flush()
-            self._writer.close()
-        except BaseException as err:
-            self._atomic.__exit__(type(err), err, err.__traceback__)
-            raise
-        self._atomic.__exit__(exc_type, exc, tb)
-
-
-class _LidarSpill:
-    """The kept LiDAR of every frame read so far, on disk instead of in memory (one row group a frame, not
-    compressed), until the plan is final; then copied, sorted and compressed, to ``lidar.parquet``.
-
-    Frames come in the order they are read (a redone plan reads more, out of order), and only the planned
-    frames are copied: memory stays at one frame, whatever the segment length.
-    """
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.points: dict[int, int] = {}  # timestamp_us -> kept points
-        self._group: dict[int, int] = {}
-        self._writer = pq.ParquetWriter(str(path), LIDAR_SCHEMA, compression="none", use_dictionary=False,
-                                        write_statistics=False)  # fmt: skip
-
-    def add(self, t: int, kept: _KeptLidar) -> None:
-        self._writer.write_table(_lidar_table({t: kept}))
-        self._group[t] = len(self._group)
-        self.points[t] = int(kept.points.shape[0])
-
-    def write(self, path: Path, stamps: Sequence[int]) -> int:
-        """Copy the frames ``stamps`` (sorted) to ``path``, compressed as :data:`LIDAR_SCHEMA` asks; its size."""
-        self._writer.close()
-        spill = pq.ParquetFile(str(self.path), pre_buffer=False)
-        try:
-            with _RowGroupWriter(
-                path, LIDAR_SCHEMA, LIDAR_FRAMES_PER_ROW_GROUP, compression="zstd", compression_level=_ZSTD_LEVEL,
-                use_dictionary=False, use_byte_stream_split=["points_vehicle.list.element"],
-            ) as writer:  # fmt: skip
-                for t in sorted(stamps):
-                    writer.add(spill.read_row_group(self._group[t]))
-        finally:
-            spill.close()
-            self.path.unlink(missing_ok=True)
-        return path.stat().st_size
-
-    def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self._writer.close()
-        self.path.unlink(missing_ok=True)
-
-
-@dataclass(frozen=True)
-class _ImageTiming:
-    """What the rolling-shutter model needs of one image (from its :class:`CameraImage`)."""
-
-    linear_velocity_mps: np.ndarray  # (3,) world axes
-    angular_velocity_radps: np.ndarray  # (3,) vehicle axes
-    shutter_s: float
-    trigger_time_s: float  # absolute
-    readout_done_time_s: float  # absolute
-
-    @classmethod
-    def of(cls, image: Any) -> _ImageTiming:
-        return cls(
-            np.asarray(image.linear_velocity_mps, dtype=np.float64).reshape(3),
-            np.asarray(image.angular_velocity_radps, dtype=np.float64).reshape(3),
-            float(image.shutter_s), float(image.trigger_time_s), float(image.readout_done_time_s),
-        )  # fmt: skip
-
-
 def _jpegs(frames: Iterable[Any], cam: int, timing: dict | None = None) -> Iterator[tuple[int, int, bytes]]:
     for frame in frames:
         image = frame.cameras[cam]
@@ -562,145 +326,6 @@ def _image_rows(
     total = len({(p.target_us, p.camera) for p in pairs} | {(p.source_us, p.camera) for p in pairs})
     yield from tqdm(heapq.merge(*streams, key=lambda row: row[:2]), total=total, desc=f"{name[:24]} images",
                     unit="frame", leave=False, disable=None)  # fmt: skip
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Self-check against Waymo's own projections (lidar_camera_projection)
-# ----------------------------------------------------------------------------------------------------------
-
-#: Laser whose points ``lidar_camera_projection`` projects.
-_TOP = 1
-
-
-def image_camera(
-    cal: CameraCalibration, pose: np.ndarray, pose_timestamp_s: float, timing: _ImageTiming, origin: np.ndarray
-) -> rs.RollingShutterCamera:
-    """The rolling-shutter camera of one image (world shifted by ``-origin``), as build-samples models it.
-
-    Raises:
-        rs.ShutterError: invalid shutter parameters.
-    """
-    intr = Intrinsics.from_calibration(cal)
-    shutter = rs.ShutterTiming.from_absolute(
-        int(cal.rolling_shutter_direction), pose_timestamp_s, timing.shutter_s, timing.trigger_time_s,
-        timing.readout_done_time_s, intr.width_px, intr.height_px,
-    )  # fmt: skip
-    world_from_vehicle = np.asarray(pose, dtype=np.float64).copy()
-    world_from_vehicle[:3, 3] -= origin
-    vehicle_from_optical = np.asarray(cal.vehicle_from_cam, dtype=np.float64) @ CAM_FROM_OPTICAL
-    motion = rs.CameraMotion(world_from_vehicle, timing.linear_velocity_mps, timing.angular_velocity_radps,
-                             vehicle_from_optical)  # fmt: skip
-    return rs.RollingShutterCamera(intr, shutter, motion)
-
-
-def projection_offsets(
-    camera: rs.RollingShutterCamera, camera_id: int, points_world: np.ndarray, projection: np.ndarray
-) -> np.ndarray:
-    """Offsets between the builder's capture-time projection of points and Waymo's stored projection.
-
-    Convention (shared with the synthetic writer): Waymo stores, per point, up to two ``(camera, x, y)`` with x, y
-    in raw pixels, 0 at the left/top edge; the stored integer is the pixel that **contains** the projection
-    (``floor(x_edge)``), so the projection is compared with ``stored + 0.5`` (up to 0.5 px per axis of rounding).
-
-    Args:
-        camera: the image's camera; camera_id: its Waymo CameraName.
-        points_world: (N, 3) float64 the points in the camera's (shifted) ``world``.
-        projection: (N, 6) the points' ``lidar_camera_projection`` channels.
-
-    Returns:
-        (M,) float64 pixel distances, one per stored projection into this camera whose capture converged.
-    """
-    out = []
-    for slot in (0, 3):
-        sel = np.flatnonzero(np.rint(projection[:, slot]) == camera_id)
-        if sel.size == 0:
-            continue
-        cap = rs.solve_capture(camera, points_world[sel])
-        ok = cap.converged
-        edge = cap.uv_raw_px[ok] + 0.5  # Waymo edge coordinates
-        stored = projection[sel[ok], slot + 1 : slot + 3] + 0.5
-        out.append(np.linalg.norm(edge - stored, axis=1))
-    return np.concatenate(out) if out else np.zeros(0)
-
-
-def _check_frames(targets: Sequence[int], n: int) -> list[int]:
-    """Up to ``n`` planned targets, spread evenly over the segment."""
-    targets = sorted(targets)
-    if n <= 0 or not targets:
-        return []
-    idx = np.unique(np.linspace(0, len(targets) - 1, min(n, len(targets))).round().astype(int))
-    return [targets[i] for i in idx]
-
-
-def projection_check(
-    segment: Any,
-    frames: Sequence[int],
-    cameras: Sequence[int],
-    calibrations: Mapping[int, CameraCalibration],
-    vehicle_poses: Mapping[int, np.ndarray],
-    camera_poses: Mapping[int, Mapping[int, Any]],
-    timing: Mapping[tuple[int, int], _ImageTiming],
-) -> dict[str, Any]:
-    """Compare the capture-time projection of the TOP points of ``frames`` with ``lidar_camera_projection``.
-
-    Returns:
-        ``{"status": "absent"}`` when the segment has no ``lidar_camera_projection`` (or the source none at all),
-        ``{"status": "unreadable", "reason": ...}`` when its rows are malformed;
-        else ``{"status": "checked", "frames": [...], "cameras": {NAME: {"points", "median_px", "p95_px"} or
-        {"skipped": reason}}}``.
-    """
-    reader = getattr(segment, "lidar_camera_projections", None)
-    try:
-        projections = reader(frames) if reader is not None and frames else None
-    except InputError as exc:  # an optional check file: recorded (verify fails it), the build goes on
-        return {"status": "unreadable", "reason": str(exc)}
-    if projections is None:
-        return {"status": "absent"}
-    offsets: dict[int, list[np.ndarray]] = {cam: [] for cam in cameras}
-    skipped: dict[int, str] = {}
-    have = sorted(t for t in frames if projections.get(t))
-    if not have:
-        return {"status": "absent", "reason": "no lidar_camera_projection rows for the checked frames"}
-    for frame in segment.iter_frames(cameras=(), lasers=(_TOP,), timestamps=have, with_images=False,
-                                     with_lidar=True):  # fmt: skip
-        t = int(frame.timestamp_us)
-        lidar = frame.lidar
-        if lidar is None or lidar.pixel_index is None or lidar.points_vehicle.shape[0] == 0:
-            continue
-        wfv = np.asarray(vehicle_poses[t], dtype=np.float64)
-        for cam in cameras:
-            entry = camera_poses[cam].get(t)
-            pose = _pose_or_none(entry)
-            tm = timing.get((t, cam))
-            if pose is None or tm is None:
-                continue
-            origin = pose[:3, 3].copy()
-            try:
-                camera = image_camera(calibrations[cam], pose, float(entry[1]), tm, origin)
-            except rs.ShutterError as exc:
-                skipped[cam] = f"invalid shutter: {exc}"
-                continue
-            top = lidar.laser == _TOP
-            for r, image in projections[t].items():
-                sel = np.flatnonzero(top & (lidar.return_index == r))
-                flat = image.reshape(-1, 6)
-                pix = lidar.pixel_index[sel]
-                if pix.size and pix.max() >= flat.shape[0]:
-                    continue
-                pts_world = lidar.points_vehicle[sel] @ wfv[:3, :3].T + (wfv[:3, 3] - origin)
-                offsets[cam].append(projection_offsets(camera, cam, pts_world, flat[pix]))
-    result: dict[str, Any] = {}
-    for cam in cameras:
-        name = CAMERA_NAMES.get(cam, str(cam))
-        d = np.concatenate(offsets[cam]) if offsets[cam] else np.zeros(0)
-        if cam in skipped:
-            result[name] = {"skipped": skipped[cam]}
-        elif d.size == 0:
-            result[name] = {"skipped": "no projected points"}
-        else:
-            result[name] = {"points": int(d.size), "median_px": float(np.median(d)),
-                            "p95_px": float(np.percentile(d, 95))}  # fmt: skip
-    return {"status": "checked", "frames": have, "cameras": result}
 
 
 # ----------------------------------------------------------------------------------------------------------
