@@ -23,23 +23,16 @@ more than once, never more than its rows' count. Row groups that hold none of th
 
 from __future__ import annotations
 
-import math
 import os
-from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.fs as pafs
-import pyarrow.parquet as pq
 
 from rp2build.errors import InputError, ShapeError
 from rp2build.geometry.frames import invert_rigid
 from rp2build.records import (
-    CAMERA_IDS,
     CAMERA_NAMES,
     LASER_IDS,
     LASER_NAMES,
@@ -53,323 +46,25 @@ from rp2build.records import (
 from rp2build.sources import range_image as ri
 from rp2build.sources import waymo_schema as ws
 
-#: Decoded row groups held per component file while iterating frames (see the module docstring).
-_ROW_GROUP_CACHE = 2
-#: Bound on ``|R Rᵀ - I|`` of a stored rotation (float32 files round at ~1e-7).
-_RIGID_TOL = 1e-4
+# Re-exported: the Arrow helpers and the component files live in their own modules.
+from rp2build.sources.waymo_v2_arrow import (  # noqa: F401
+    _RIGID_TOL,
+    _as_array,
+    _float_column,
+    _name,
+    _range_image,
+    _rigid_transforms,
+    _sensor_ids,
+    list_column_to_numpy,
+)
+from rp2build.sources.waymo_v2_files import (  # noqa: F401
+    _ROW_GROUP_CACHE,
+    _ComponentFile,
+    _KeyIndex,
+    _RowGroupStream,
+)
+
 TOP = LASER_IDS["TOP"]
-
-# ----------------------------------------------------------------------------------------------------------
-# Arrow -> numpy helpers (no segment context; callers add it)
-# ----------------------------------------------------------------------------------------------------------
-
-
-def _as_array(column: pa.Array | pa.ChunkedArray) -> pa.Array:
-    """One contiguous Arrow array, dictionary-decoded."""
-    if isinstance(column, pa.ChunkedArray):
-        column = column.combine_chunks() if column.num_chunks != 1 else column.chunk(0)
-    if pa.types.is_dictionary(column.type):
-        column = column.dictionary_decode()
-    return column
-
-
-def list_column_to_numpy(
-    column: pa.Array | pa.ChunkedArray, width: int | None = None, *, dtype: type | np.dtype = np.float64
-) -> np.ndarray:
-    """A ``list`` / ``large_list`` / ``fixed_size_list`` column of numbers as an (n, k) numpy array.
-
-    Args:
-        column: n rows, each a list of k numbers (float or integer, any width); no nulls.
-        width: the expected k (16 for a transform, 3 for a shape), or None to take it from the data
-            (then every row must have the same length).
-        dtype: the output dtype.
-
-    Returns:
-        (n, k) array of ``dtype`` (a copy only where a conversion is needed).
-
-    Raises:
-        ShapeError: not a list column, a null row or value, or a row of another length.
-    """
-    arr = _as_array(column)
-    kind = arr.type
-    if not (pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind)):
-        raise ShapeError(f"expected a list column, got {kind}")
-    if not (pa.types.is_floating(kind.value_type) or pa.types.is_integer(kind.value_type)):
-        raise ShapeError(f"expected a list of numbers, got {kind}")
-    n = len(arr)
-    if arr.null_count:
-        raise ShapeError(f"{arr.null_count} of {n} rows are null")
-    if pa.types.is_fixed_size_list(kind):
-        k = kind.list_size
-        if width is not None and k != width:
-            raise ShapeError(f"expected {width} values per row, got {k}")
-    else:
-        lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
-        k = int(lengths[0]) if n else (width or 0)
-        if width is not None:
-            k = width
-        bad = np.flatnonzero(lengths != k)
-        if bad.size:
-            raise ShapeError(f"expected {k} values per row, row {int(bad[0])} has {int(lengths[bad[0]])}")
-    values = arr.flatten()
-    if values.null_count:
-        raise ShapeError(f"{values.null_count} null values")
-    out = values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
-    return out.reshape(n, k)
-
-
-def _sensor_ids(column: pa.Array | pa.ChunkedArray, names: dict[str, int]) -> np.ndarray:
-    """``key.camera_name`` / ``key.laser_name`` as (n,) int64 ids, from integers or names ('FRONT', '1')."""
-    arr = _as_array(column)
-    if arr.null_count:
-        raise ShapeError(f"{arr.null_count} null names")
-    if pa.types.is_integer(arr.type):
-        return arr.to_numpy(zero_copy_only=False).astype(np.int64)
-    if not (pa.types.is_string(arr.type) or pa.types.is_large_string(arr.type)):
-        raise ShapeError(f"expected integer or string names, got {arr.type}")
-    lookup: dict[str, int] = {}
-    for text in pc.unique(arr).to_pylist():
-        key = text.strip().upper().rsplit(".", 1)[-1]  # 'TOP', 'top', 'LaserName.TOP'
-        if key.lstrip("-").isdigit():
-            lookup[text] = int(key)
-        elif key in names:
-            lookup[text] = names[key]
-        else:
-            raise ShapeError(f"unknown name {text!r} (known: {', '.join(names)})")
-    return np.array([lookup[t] for t in arr.to_pylist()], dtype=np.int64)
-
-
-def _float_column(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
-    arr = _as_array(column)
-    if arr.null_count:
-        raise ShapeError(f"{arr.null_count} null values")
-    if not (pa.types.is_floating(arr.type) or pa.types.is_integer(arr.type)):
-        raise ShapeError(f"expected numbers, got {arr.type}")
-    return arr.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
-
-
-def _rigid_transforms(
-    values16: np.ndarray, labels: Sequence[object] | None = None, *, non_finite_as_nan: bool = False
-) -> np.ndarray:
-    """(n, 16) row-major numbers as (n, 4, 4) float64 rigid transforms.
-
-    Args:
-        values16: (n, 16) numbers, row-major.
-        labels: how to name row i in an error (``labels[i]``), or None to name it by position.
-        non_finite_as_nan: when true, a row with any NaN or inf becomes a (4, 4) matrix full of NaN instead of
-            an error (poses: the frame is skipped downstream); finite rows are checked as usual.
-
-    Raises:
-        ShapeError: naming the first bad row by ``labels[i]`` (or its position) and showing the matrix.
-    """
-    mats = values16.reshape(-1, 4, 4).astype(np.float64)  # a copy: rows may be overwritten below
-    finite = np.isfinite(mats).all(axis=(1, 2))
-    if non_finite_as_nan:
-        mats[~finite] = np.nan
-    rot = mats[:, :3, :3]
-    with np.errstate(invalid="ignore"):
-        ortho = np.abs(np.einsum("nij,nkj->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
-        bottom = np.abs(mats[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1)
-        bad = ~finite | ~(ortho <= _RIGID_TOL) | ~(bottom <= 1e-6)
-        bad |= np.linalg.det(np.nan_to_num(rot)) < 0
-        if non_finite_as_nan:
-            bad &= finite
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        which = "" if labels is None and len(mats) == 1 else f" of {labels[i] if labels is not None else f'row {i}'}"
-        raise ShapeError(f"transform{which} is not rigid: {mats[i].round(6).tolist()}")
-    return mats
-
-
-def _range_image(table: pa.Table, values_col: str, shape_col: str, row: int, channels: int) -> np.ndarray | None:
-    """One range image (H, W, channels) of a decoded row group, or None when the row stores none."""
-    shape_arr = _as_array(table.column(shape_col).slice(row, 1))
-    values_arr = _as_array(table.column(values_col).slice(row, 1))
-    if shape_arr.null_count or values_arr.null_count:
-        return None
-    shape = list_column_to_numpy(shape_arr, None, dtype=np.int64)[0]
-    values = values_arr.flatten().to_numpy(zero_copy_only=False)
-    if values.size == 0 and (shape.size == 0 or int(np.prod(shape)) == 0):
-        return None
-    if shape.size != 3 or shape[2] != channels or np.any(shape <= 0):
-        raise ShapeError(f"malformed shape {shape.tolist()}: expected [H, W, {channels}]")
-    if values.size != int(np.prod(shape)):
-        raise ShapeError(f"malformed shape: {values.size} values for shape {shape.tolist()}")
-    return values.reshape(tuple(int(s) for s in shape))
-
-
-def _name(ids: dict[int, str], sensor: int) -> str:
-    return f"{ids.get(sensor, 'UNKNOWN')} ({sensor})"
-
-
-# ----------------------------------------------------------------------------------------------------------
-# One component file
-# ----------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _KeyIndex:
-    """Where each row of a component file is: ``rows[(timestamp_us, sensor)] = (row_group, row)``.
-
-    ``sensor`` is 0 for components without a camera/laser key, timestamps are 0 for those without one.
-    """
-
-    rows: dict[tuple[int, int], tuple[int, int]]
-
-    def timestamps(self, sensor: int | None = None) -> list[int]:
-        return sorted({t for t, s in self.rows if sensor is None or s == sensor})
-
-
-class _ComponentFile:
-    """One ``<component>/<segment>.parquet``: opened lazily, footer and columns checked, errors given context."""
-
-    def __init__(self, fs: pafs.FileSystem, fs_path: str, display_path: str, segment: str, component: str):
-        self.fs = fs
-        self.fs_path = fs_path
-        self.path = display_path
-        self.segment = segment
-        self.component = component
-        self._file: pq.ParquetFile | None = None
-        self._index: _KeyIndex | None = None
-
-    def error(self, reason: str) -> InputError:
-        return InputError(f"{self.component}: {reason}", segment=self.segment, path=self.path)
-
-    @contextmanager
-    def reading(self, what: str) -> Iterator[None]:
-        """Turn pyarrow and shape errors raised inside into an :class:`InputError` naming this file."""
-        try:
-            yield
-        except InputError:
-            raise
-        except ShapeError as exc:
-            raise self.error(f"{what}: {exc}") from exc
-        except (pa.ArrowException, OSError, ValueError, KeyError) as exc:
-            raise self.error(f"{what}: cannot read ({type(exc).__name__}: {exc})") from exc
-
-    def exists(self) -> bool:
-        try:
-            return self.fs.get_file_info(self.fs_path).type == pafs.FileType.File
-        except (pa.ArrowException, OSError) as exc:
-            raise self.error(f"cannot stat ({exc})") from exc
-
-    @property
-    def parquet(self) -> pq.ParquetFile:
-        if self._file is None:
-            if not self.exists():
-                raise self.error("missing component file")
-            with self.reading("not a Parquet file or truncated"):
-                parquet = pq.ParquetFile(self.fs.open_input_file(self.fs_path), pre_buffer=False)
-                names = set(parquet.schema_arrow.names)
-            missing = [c for c in ws.SCHEMAS[self.component].names if c not in names]
-            if missing:
-                parquet.close()
-                raise self.error(f"missing column(s) {', '.join(missing)}")
-            self._file = parquet
-        return self._file
-
-    def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-
-    def read(self, columns: Sequence[str]) -> pa.Table:
-        """These columns of every row (only for small columns: keys, poses, calibrations)."""
-        pf = self.parquet
-        with self.reading(f"reading {', '.join(columns)}"):
-            return pf.read(columns=list(columns), use_threads=False)
-
-    def read_row_group(self, group: int, columns: Sequence[str]) -> pa.Table:
-        pf = self.parquet
-        with self.reading(f"reading row group {group}"):
-            return pf.read_row_group(group, columns=list(columns), use_threads=False)
-
-    def check_segment(self, table: pa.Table) -> None:
-        with self.reading(ws.KEY_SEGMENT):
-            names = _as_array(table.column(ws.KEY_SEGMENT))
-            if names.null_count:
-                raise ShapeError("null segment names")
-            others = [s for s in pc.unique(names).to_pylist() if s != self.segment]
-        if others:
-            raise self.error(f"rows of another segment {others[0]!r} ({ws.KEY_SEGMENT})")
-
-    def sensor_keys(self, table: pa.Table, key: str) -> np.ndarray:
-        with self.reading(key):
-            return _sensor_ids(table.column(key), CAMERA_IDS if key == ws.KEY_CAMERA else LASER_IDS)
-
-    def timestamps(self, table: pa.Table) -> np.ndarray:
-        with self.reading(ws.KEY_TIMESTAMP):
-            arr = _as_array(table.column(ws.KEY_TIMESTAMP))
-            if arr.null_count or not pa.types.is_integer(arr.type):
-                raise ShapeError(f"expected non-null integers, got {arr.type} with {arr.null_count} nulls")
-            return arr.to_numpy(zero_copy_only=False).astype(np.int64)
-
-    def key_index(self) -> _KeyIndex:
-        """Read the key columns only (cheap) and locate every row; duplicates and other segments raise."""
-        if self._index is None:
-            declared = ws.SCHEMAS[self.component].names
-            sensor_key = next((k for k in (ws.KEY_CAMERA, ws.KEY_LASER) if k in declared), None)
-            has_ts = ws.KEY_TIMESTAMP in declared
-            columns = [ws.KEY_SEGMENT] + ([ws.KEY_TIMESTAMP] if has_ts else []) + ([sensor_key] if sensor_key else [])
-            table = self.read(columns)
-            self.check_segment(table)
-            n = table.num_rows
-            ts = self.timestamps(table) if has_ts else np.zeros(n, np.int64)
-            sensors = self.sensor_keys(table, sensor_key) if sensor_key else np.zeros(n, np.int64)
-            meta = self.parquet.metadata
-            sizes = np.array([meta.row_group(g).num_rows for g in range(meta.num_row_groups)], np.int64)
-            groups = np.repeat(np.arange(sizes.size), sizes)
-            rows_in_group = np.arange(n) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-            rows: dict[tuple[int, int], tuple[int, int]] = {}
-            for t, s, g, r in zip(ts.tolist(), sensors.tolist(), groups.tolist(), rows_in_group.tolist(), strict=True):
-                if (t, s) in rows:
-                    sensor = _name(CAMERA_NAMES if sensor_key == ws.KEY_CAMERA else LASER_NAMES, s)
-                    raise self.error(f"duplicate rows for timestamp {t}, {sensor}")
-                rows[(t, s)] = (g, r)
-            self._index = _KeyIndex(rows)
-        return self._index
-
-
-class _RowGroupStream:
-    """Serves the row groups of one file in an order known in advance, holding at most ``capacity`` decoded.
-
-    ``schedule`` is the sequence of row groups the caller will ask for; :meth:`get` must be called in that
-    order. A row group leaves the cache right after its last use; on a full cache the one needed furthest
-    ahead goes (Belady's rule), so a file sorted by time is read exactly once.
-    """
-
-    def __init__(
-        self, file: _ComponentFile, columns: Sequence[str], schedule: Sequence[int], capacity: int = _ROW_GROUP_CACHE
-    ):
-        self.file = file
-        self.columns = list(columns)
-        self.capacity = capacity
-        self._uses: dict[int, deque[int]] = defaultdict(deque)
-        for position, group in enumerate(schedule):
-            self._uses[group].append(position)
-        self._cache: dict[int, pa.Table] = {}
-
-    def _next_use(self, group: int) -> float:
-        uses = self._uses[group]
-        return uses[0] if uses else math.inf
-
-    def get(self, group: int) -> pa.Table:
-        uses = self._uses[group]
-        if not uses:
-            raise RuntimeError(f"row group {group} of {self.file.path} asked for outside the schedule")
-        uses.popleft()
-        table = self._cache.pop(group, None)
-        if table is None:
-            table = self.file.read_row_group(group, self.columns)
-        if uses:
-            if len(self._cache) >= self.capacity:
-                victim = max(self._cache, key=self._next_use)
-                if self._next_use(victim) < uses[0]:
-                    return table  # everything cached is needed sooner than this one: do not keep it
-                del self._cache[victim]
-            self._cache[group] = table
-        return table
-
 
 # ----------------------------------------------------------------------------------------------------------
 # Public API
