@@ -69,32 +69,37 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 import sys
-from collections import Counter, deque
-from collections.abc import Iterable, Iterator, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from rp2build.config import McapConfig
-from rp2build.errors import ConfigError, InputError, ShapeError
-from rp2build.geometry.camera import DISTORTION_MODELS, EQUIDISTANT, PLUMB_BOB, RATIONAL_POLYNOMIAL
-from rp2build.geometry.checks import as_camera_matrix
-from rp2build.geometry.frames import OPTICAL_FROM_CAM, invert_rigid, make_transform
+from rp2build.errors import ConfigError, InputError
+from rp2build.geometry.frames import invert_rigid, make_transform
 from rp2build.geometry.quaternion import quaternion_from_rotation
-from rp2build.records import (
-    CAMERA_NAMES,
-    LASER_NAMES,
-    CameraCalibration,
-    CameraImage,
-    Frame,
-    FrameStats,
-    LidarCalibration,
-    LidarPoints,
+from rp2build.records import CAMERA_NAMES, FrameStats
+from rp2build.sources.mcap.calibration import (  # noqa: F401
+    _AXIS_MAX_VERTICAL,
+    _DOWN_MIN,
+    _MODEL_NAMES,
+    GLOBAL_SHUTTER,
+    READOUT_DIRECTIONS,
+    _Calibrations,
+    _same_calibration,
+)
+from rp2build.sources.mcap.common import TOP, _cam, _Entry, _t  # noqa: F401
+from rp2build.sources.mcap.frames import _FrameReading  # noqa: F401
+from rp2build.sources.mcap.ground import (  # noqa: F401
+    _GROUND_BAND_M,
+    _GROUND_BIN_M,
+    _GROUND_BOX,
+    _GROUND_MAX_CLOUDS,
+    _GROUND_MIN_BAND_M,
+    _GROUND_MIN_POINTS,
+    _GroundHeight,
 )
 from rp2build.sources.mcap.messages import (
     CALIBRATION,
@@ -105,65 +110,24 @@ from rp2build.sources.mcap.messages import (
     ROS2_SCHEMAS,
     TRANSFORM,
     CalibrationMsg,
-    CloudMsg,
     Decoders,
     ImageMsg,
     MessageError,
     PoseMsg,
 )
+from rp2build.sources.mcap.recording import (  # noqa: F401
+    _MCAP_MAGIC,
+    _RecordReading,
+    _torn_record,
+)
 from rp2build.sources.mcap.ros2_msgs import short_name
 from rp2build.sources.mcap.tf import PoseTrack, TransformLookupError, TransformTree, frame_name
 from rp2build.sources.waymo_schema import SPLITS
 
-TOP = 1
-#: Waymo RollingShutterReadOutDirection: GLOBAL_SHUTTER unless the pipeline file gives a camera a readout.
-GLOBAL_SHUTTER = 5
-READOUT_DIRECTIONS: dict[str, int] = {"top_to_bottom": 1, "left_to_right": 2, "bottom_to_top": 3,
-                                      "right_to_left": 4}  # fmt: skip
-#: ``distortion_model`` names of CameraInfo / CameraCalibration, and the model each one is.
-_MODEL_NAMES: dict[str, str] = {"plumb_bob": PLUMB_BOB, "radtan": PLUMB_BOB, "rational_polynomial": RATIONAL_POLYNOMIAL,
-                                "equidistant": EQUIDISTANT, "fisheye": EQUIDISTANT, "kannala_brandt": EQUIDISTANT}
-#: The last bytes of a complete MCAP file (its closing magic).
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
 #: Half-width of the central difference that gives velocities, nanoseconds.
 _VELOCITY_HALF_NS = 10_000_000
-#: Axis tests of the frame conventions (cosines): a camera's "down" must point down, its optical axis must not
-#: point straight up or down; the base frame's z axis must point up in the world frame.
-_DOWN_MIN = 0.3
-_AXIS_MAX_VERTICAL = 0.9
+#: Axis test of the base frame (cosine): its z axis must point up in the world frame.
 _BASE_UP_MIN = 0.8
-#: Ground estimate: the box under and ahead of the car (x from, x to, |y| below; metres, base frame), the
-#: histogram bin of the first guess, the robust plane fit's inlier band, the clouds used and the points needed.
-_GROUND_BOX = (-4.0, 20.0, 3.0)
-_GROUND_BIN_M = 0.05
-_GROUND_BAND_M = 0.15
-_GROUND_MIN_BAND_M = 0.03
-_GROUND_MAX_CLOUDS = 10
-_GROUND_MIN_POINTS = 200
-
-
-def _t(ns: int | float) -> str:
-    return f"t={ns / 1e9:.6f} s"
-
-
-def _cam(camera: int) -> str:
-    return f"{CAMERA_NAMES.get(camera, 'UNKNOWN')} ({camera})"
-
-
-@dataclass(frozen=True)
-class _Entry:
-    """One indexed image or cloud message: its stamp, and where to find it again (topic, log time, occurrence
-    among the messages of that topic with that log time)."""
-
-    stamp_ns: int
-    topic: str
-    log_ns: int
-    occurrence: int
-    frame_id: str
-
-    @property
-    def key(self) -> tuple[str, int, int]:
-        return (self.topic, self.log_ns, self.occurrence)
 
 
 def _check_config(cfg: McapConfig) -> None:
@@ -218,31 +182,6 @@ def _is_cloud_schema(schema: Any, channel: Any) -> bool:
     if channel.message_encoding == "cdr":
         return short_name(name) in ROS2_SCHEMAS[CLOUD]
     return channel.message_encoding == "protobuf" and name in FOXGLOVE_SCHEMAS[CLOUD]
-
-
-def _torn_record(fh: Any, offset: int, size: int) -> dict[str, Any]:
-    """What the incomplete last record of a truncated MCAP file was: ``record`` ``chunk`` (with
-    ``lost_log_time_ns``, the log-time span of its messages, when its header survived), ``message``, ``other``
-    or ``none`` (the file ends on a record boundary)."""
-    if offset >= size:
-        return {"record": "none"}
-    fh.seek(offset)
-    head = fh.read(1 + 8 + 16)
-    opcode = head[0]
-    if opcode == 0x06:  # Chunk: length u64, then message_start_time u64, message_end_time u64
-        out: dict[str, Any] = {"record": "chunk"}
-        if len(head) == 25:
-            start, end = struct.unpack("<QQ", head[9:25])
-            out["lost_log_time_ns"] = [int(start), int(end)]
-        return out
-    return {"record": "message" if opcode == 0x05 else "other"}
-
-
-def _same_calibration(a: CalibrationMsg, b: CalibrationMsg) -> bool:
-    same = (a.width_px, a.height_px, a.distortion_model, frame_name(a.frame_id)) == (
-        b.width_px, b.height_px, b.distortion_model, frame_name(b.frame_id))  # fmt: skip
-    same = same and np.allclose(a.K, b.K, rtol=1e-9, atol=1e-9) and len(a.D) == len(b.D)
-    return bool(same and np.allclose(a.D, b.D, rtol=1e-9, atol=1e-12))
 
 
 def _rotation_rate(world_from_a: np.ndarray, world_from_b: np.ndarray, dt_s: float) -> np.ndarray:
@@ -330,7 +269,7 @@ class McapDataset:
 # ----------------------------------------------------------------------------------------------------------
 
 
-class McapSegment:
+class McapSegment(_RecordReading, _Calibrations, _FrameReading, _GroundHeight):
     """One recording. The index pass (all small topics, the stamps of images and clouds) runs on first use.
 
     Attributes:
@@ -385,102 +324,6 @@ class McapSegment:
     def error(self, reason: str) -> InputError:
         return InputError(reason, segment=self.name, path=str(self.recording))
 
-    # --- file access ------------------------------------------------------------------------------------
-
-    @contextmanager
-    def _reader(self) -> Iterator[Any]:
-        from mcap.exceptions import McapError
-        from mcap.reader import make_reader
-
-        try:
-            with open(self.recording, "rb") as fh:
-                yield make_reader(fh)
-        except (McapError, EOFError, ValueError, OSError, struct.error) as exc:
-            raise self.error(f"cannot read the MCAP file ({type(exc).__name__}: {exc})") from exc
-
-    def _complete_file(self) -> bool:
-        """Whether the recording ends with the MCAP magic (a recorder killed before its footer leaves none)."""
-
-        def build() -> bool:
-            try:
-                with open(self.recording, "rb") as fh:
-                    fh.seek(0, os.SEEK_END)
-                    size = fh.tell()
-                    fh.seek(max(0, size - len(_MCAP_MAGIC)))
-                    return size >= 2 * len(_MCAP_MAGIC) and fh.read() == _MCAP_MAGIC
-            except OSError as exc:
-                raise self.error(f"cannot read the MCAP file ({type(exc).__name__}: {exc})") from exc
-
-        return self._cached("complete", build)
-
-    def _messages(self, topics: Sequence[str] | None, start_ns: int | None = None,
-                  end_ns: int | None = None) -> Iterator[tuple[Any, Any, Any]]:  # fmt: skip
-        """``(schema, channel, message)`` of ``topics`` (None: every topic) logged in ``[start_ns, end_ns)``.
-
-        A complete file is read through its index in log-time order. A file without its footer (a recorder killed
-        while writing) is read from the start as far as its records are whole, in the order they were written
-        (the same order on every pass); the first pass warns with what was lost.
-        """
-        if self._complete_file():
-            with self._reader() as reader:
-                yield from reader.iter_messages(topics=topics, starting_at=start_ns, ending_before=end_ns,
-                                                log_time_order=True)  # fmt: skip
-            return
-        from mcap.records import Channel, Message, Schema
-        from mcap.stream_reader import StreamReader
-
-        wanted = None if topics is None else set(topics)
-        schemas: dict[int, Any] = {}
-        channels: dict[int, Any] = {}
-        count, whole_end = 0, 0
-        try:
-            fh = open(self.recording, "rb")
-        except OSError as exc:
-            raise self.error(f"cannot read the MCAP file ({type(exc).__name__}: {exc})") from exc
-        with fh:
-            size = os.fstat(fh.fileno()).st_size
-            records = StreamReader(fh).records
-            while True:
-                try:
-                    rec = next(records)
-                except StopIteration:
-                    break
-                except Exception as exc:  # noqa: BLE001 - the torn last record: struct, EOF or decompression errors
-                    if whole_end == 0:
-                        raise self.error(f"cannot read the MCAP file, no whole record in it ({type(exc).__name__}: "
-                                         f"{exc})") from exc  # fmt: skip
-                    break
-                whole_end = fh.tell()
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    channel = channels.get(rec.channel_id)
-                    if channel is None:
-                        continue
-                    count += 1
-                    if wanted is not None and channel.topic not in wanted:
-                        continue
-                    if (start_ns is not None and rec.log_time < start_ns) or (end_ns is not None and
-                                                                              rec.log_time >= end_ns):  # fmt: skip
-                        continue
-                    yield schemas.get(channel.schema_id), channel, rec
-            torn = _torn_record(fh, whole_end, size)
-        if "truncated" not in self._warned:
-            self._warned.add("truncated")
-            lost = size - whole_end
-            what = {"chunk": "a torn chunk: its messages, logged from {} to {}, are lost",
-                    "message": "a torn message", "other": "a torn index or summary record: no message is lost",
-                    "none": "no torn record: no message is lost"}[torn["record"]]  # fmt: skip
-            if torn["record"] == "chunk":
-                span = torn.get("lost_log_time_ns")
-                what = what.format(*(_t(v) for v in span)) if span else "a torn chunk: its messages are lost"
-            self.warn(f"the MCAP file has no footer (a recorder stopped while writing): read {count} messages as far "
-                      f"as its records are whole; the last {lost} bytes of the file ({100.0 * lost / max(size, 1):.2f} "
-                      f"%) are {what}; the summary and footer are missing")  # fmt: skip
-            self._cache.setdefault("notes", {})["truncated"] = {"messages_read": count, "bytes_lost": lost,
-                                                                "bytes": size, "torn": torn}  # fmt: skip
 
     def warn(self, text: str) -> None:
         """A warning on stderr naming the recording, also kept for ``dataset.json`` (:meth:`notes`)."""
@@ -658,220 +501,6 @@ class McapSegment:
             self._cache[key] = build()
         return self._cache[key]
 
-    def camera_calibrations(self) -> dict[int, CameraCalibration]:
-        """Every mapped camera's calibration, by CameraName id (intrinsics + static extrinsic, checked)."""
-        return dict(self._cached("cameras", self._read_camera_calibrations))
-
-    def camera_calibration(self, camera: int) -> CameraCalibration:
-        """One camera's calibration; InputError naming the mapped cameras when it is not one of them."""
-        cals = self.camera_calibrations()
-        if camera not in cals:
-            have = ", ".join(_cam(c) for c in cals)
-            raise self.error(f"no calibration for camera {_cam(camera)}: camera_ids maps {have}")
-        return cals[camera]
-
-    def _read_camera_calibrations(self) -> dict[int, CameraCalibration]:
-        return {cam: versions[0][1] for cam, versions in self._calibration_versions().items()}
-
-    def camera_calibration_versions(self, camera: int) -> list[tuple[int, CameraCalibration]]:
-        """``(from_us, calibration)`` of each calibration a camera's images use, in time order: the first from
-        the start, each later one (a new ``CameraInfo``) from its stamp (microseconds, floor) on."""
-        self.camera_calibration(camera)
-        return list(self._calibration_versions()[camera])
-
-    def camera_calibration_at(self, camera: int, stamp_us: int) -> CameraCalibration:
-        """The calibration in force at a stamp (the latest one stamped at or before it; the first before that)."""
-        versions = self.camera_calibration_versions(camera)
-        starts = [t for t, _ in versions]
-        return versions[max(0, int(np.searchsorted(starts, int(stamp_us), side="right")) - 1)][1]
-
-    def _calibration_versions(self) -> dict[int, list[tuple[int, CameraCalibration]]]:
-        def build() -> dict[int, list[tuple[int, CameraCalibration]]]:
-            self._load()
-            cfg = self.config
-            out = {}
-            for i, (cam, image_topic, info_topic) in enumerate(zip(cfg.camera_ids, cfg.image_topics,
-                                                                   cfg.camera_info_topics, strict=True)):  # fmt: skip
-                first = self._images[image_topic][0]
-                versions = self._calibs.get(info_topic)
-                if not versions:
-                    raise self.error(
-                        f"camera {_cam(cam)}: the images on {image_topic} (first at {_t(first.stamp_ns)}) have no "
-                        f"calibration: no message on {info_topic}"
-                    )
-                cals = [self._camera_calibration(cam, i, image_topic, info_topic, v) for v in versions]
-                out[cam] = [(0 if k == 0 else v.stamp_ns // 1000, c) for k, (v, c) in enumerate(zip(versions, cals,
-                                                                                                 strict=True))]
-            return dict(sorted(out.items()))
-
-        return self._cached("calibration_versions", build)
-
-    def _camera_calibration(self, cam: int, index: int, image_topic: str, info_topic: str,
-                            cal: CalibrationMsg) -> CameraCalibration:  # fmt: skip
-        cfg = self.config
-        first = self._images[image_topic][0]
-        where = f"camera {_cam(cam)}, {info_topic} at {_t(cal.stamp_ns)}"
-        try:
-            K = as_camera_matrix("K", cal.K)
-        except ShapeError as exc:
-            raise self.error(f"{where}: uncalibrated or invalid K ({exc})") from exc
-        if cal.width_px <= 0 or cal.height_px <= 0:
-            raise self.error(f"{where}: image size {cal.width_px} x {cal.height_px}")
-        distortion, model = self._distortion(cal, where)
-        frame, image_frame = frame_name(cal.frame_id), frame_name(first.frame_id)
-        if not frame:
-            frame = image_frame
-        if image_frame and image_frame != frame:
-            raise self.error(f"{where}: calibration frame {frame!r} differs from the frame {image_frame!r} of the "
-                             f"images on {image_topic} (first at {_t(first.stamp_ns)})")  # fmt: skip
-        if not frame:
-            raise self.error(f"{where}: neither the calibration nor the images name a frame (frame_id is empty)")
-        mismatched = [e for e in self._images[image_topic] if frame_name(e.frame_id) not in ("", frame)]
-        if mismatched:
-            e = mismatched[0]
-            raise self.error(f"topic {image_topic} at {_t(e.stamp_ns)}: image in frame {e.frame_id!r}, the "
-                             f"calibration's is {frame!r}")  # fmt: skip
-        try:
-            base_from_frame = self._tree.static_transform(cfg.base_frame, frame)
-        except TransformLookupError as exc:
-            raise self.error(f"{where}: camera frame {frame}: {exc}") from exc
-        vehicle_from_frame = self.vehicle_from_base @ base_from_frame
-        self._check_camera_axes(vehicle_from_frame, frame, where)
-        vehicle_from_cam = vehicle_from_frame
-        if cfg.camera_frames == "optical":
-            vehicle_from_cam = vehicle_from_frame @ OPTICAL_FROM_CAM
-        if cal is self._calibs[info_topic][0]:
-            self._check_image_size(image_topic, cal, where)
-        readout = cfg.readout_s[index] if cfg.readout_s else 0.0
-        direction = GLOBAL_SHUTTER
-        if readout > 0.0:
-            direction = READOUT_DIRECTIONS[cfg.readout_directions[index] if cfg.readout_directions else "left_to_right"]
-        return CameraCalibration(
-            camera=cam,
-            f_u_px=float(K[0, 0]),
-            f_v_px=float(K[1, 1]),
-            c_u_px=float(K[0, 2]) + 0.5,
-            c_v_px=float(K[1, 2]) + 0.5,
-            distortion=distortion,
-            vehicle_from_cam=vehicle_from_cam,
-            width_px=int(cal.width_px),
-            height_px=int(cal.height_px),
-            rolling_shutter_direction=direction,
-            distortion_model=model,
-        )
-
-    def _distortion(self, cal: CalibrationMsg, where: str) -> tuple[np.ndarray, str]:
-        """The coefficients and model (:mod:`rp2build.geometry.camera`) of a calibration message.
-
-        ``plumb_bob`` / ``radtan``: 5; ``rational_polynomial``: 8 (with k4 = k5 = k6 = 0 it is plumb_bob);
-        ``equidistant`` (also ``fisheye``, ``kannala_brandt``): OpenCV's fisheye, 4. Shorter lists are padded
-        with zeros; non-zero coefficients beyond the model's are an error.
-        """
-        name = cal.distortion_model.strip().lower()
-        d = np.array(cal.D, dtype=np.float64)
-        if name in ("", "none") and not np.any(d):
-            return np.zeros(5), PLUMB_BOB
-        model = _MODEL_NAMES.get(name)
-        if model is None:
-            raise self.error(f"{where}: distortion model {cal.distortion_model!r} is not supported "
-                             f"(one of {', '.join(sorted(_MODEL_NAMES))})")  # fmt: skip
-        n = DISTORTION_MODELS[model]
-        if not np.all(np.isfinite(d)):
-            raise self.error(f"{where}: non-finite distortion coefficients {d.tolist()}")
-        if d.size > n and np.any(np.abs(d[n:]) > 1e-12):
-            raise self.error(f"{where}: {cal.distortion_model} has {d.size} coefficients, the model reads {n} "
-                             f"(the extra ones {d[n:].tolist()} are not zero)")  # fmt: skip
-        out = np.zeros(n)
-        out[: min(n, d.size)] = d[:n]
-        if model == RATIONAL_POLYNOMIAL and not np.any(out[5:]):
-            return out[:5].copy(), PLUMB_BOB  # the same lens, in the plumb_bob model
-        return out, model
-
-    def _check_camera_axes(self, vehicle_from_frame: np.ndarray, frame: str, where: str) -> None:
-        """REP 103: an optical frame has y down and z (the optical axis) roughly horizontal; a body frame z up."""
-        r = vehicle_from_frame[:3, :3]
-        base = self.config.base_frame
-        axes = f"x = {np.round(r[:, 0], 3).tolist()}, y = {np.round(r[:, 1], 3).tolist()}, " \
-               f"z = {np.round(r[:, 2], 3).tolist()} in {base}"  # fmt: skip
-        if self.config.camera_frames == "optical":
-            if r[2, 1] > -_DOWN_MIN or abs(r[2, 2]) > _AXIS_MAX_VERTICAL:
-                hint = " It looks like a body frame (z up): publish the *_optical_frame or set camera_frames = " \
-                       "'body'." if r[2, 2] > _DOWN_MIN else ""  # fmt: skip
-                raise self.error(f"{where}: camera frame {frame} is not an optical frame (REP 103 *_optical_frame: "
-                                 f"x right, y down, z forward); its axes: {axes}.{hint}")  # fmt: skip
-        else:
-            if r[2, 2] < _DOWN_MIN or abs(r[2, 0]) > _AXIS_MAX_VERTICAL:
-                hint = " It looks like an optical frame (y down): set camera_frames = 'optical'." \
-                       if r[2, 1] < -_DOWN_MIN else ""  # fmt: skip
-                raise self.error(f"{where}: camera frame {frame} is not a body frame (REP 103: x forward, y left, "
-                                 f"z up); its axes: {axes}.{hint}")  # fmt: skip
-        if vehicle_from_frame[2, 3] <= 0.0:
-            raise self.error(f"{where}: camera frame {frame} is at z = {vehicle_from_frame[2, 3]:.3f} m, not above "
-                             f"the road (base_frame {base}, base_height_m {self.config.base_height_m})")  # fmt: skip
-
-    def _check_image_size(self, image_topic: str, cal: CalibrationMsg, where: str) -> None:
-        import cv2
-
-        img = self._first_image[image_topic]
-        decoded = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if decoded is None:
-            raise self.error(f"topic {image_topic} at {_t(img.stamp_ns)}: cannot decode the {img.format} image")
-        h, w = decoded.shape[:2]
-        if (w, h) != (cal.width_px, cal.height_px):
-            raise self.error(f"topic {image_topic} at {_t(img.stamp_ns)}: image of {w} x {h} pixels, but {where} "
-                             f"says {cal.width_px} x {cal.height_px}")  # fmt: skip
-
-    def lidar_calibrations(self) -> dict[int, LidarCalibration]:
-        """The point cloud topic as laser TOP (1): static extrinsic and beam inclinations of the first cloud."""
-        return dict(self._cached("lidars", self._read_lidar_calibrations))
-
-    def lidar_calibration(self, laser: int) -> LidarCalibration:
-        cals = self.lidar_calibrations()
-        if laser not in cals:
-            raise self.error(f"no calibration for laser {LASER_NAMES.get(laser, 'UNKNOWN')} ({laser}): the MCAP "
-                             f"source reads its point cloud topics ({', '.join(self._cloud_topics)}) merged as TOP "
-                             f"(1)")  # fmt: skip
-        return cals[laser]
-
-    def _main_topic(self) -> str:
-        self._load()
-        return self._cloud_topics[0]
-
-    def _base_from_cloud_frame(self, topic: str | None = None) -> np.ndarray:
-        """(4, 4) static ``base_from_<cloud frame>`` of a point cloud topic (default: the main LiDAR's)."""
-        topic = topic or self._main_topic()
-
-        def build() -> np.ndarray:
-            first = self._clouds[topic][0]
-            frame = frame_name(first.frame_id)
-            if not frame:
-                raise self.error(f"topic {first.topic} at {_t(first.stamp_ns)}: the cloud names no frame")
-            try:
-                return self._tree.static_transform(self.config.base_frame, frame)
-            except TransformLookupError as exc:
-                raise self.error(f"topic {first.topic} at {_t(first.stamp_ns)}: cloud frame {frame}: {exc}") from exc
-
-        return self._cached(f"base_from_cloud/{topic}", build)
-
-    def _read_lidar_calibrations(self) -> dict[int, LidarCalibration]:
-        vehicle_from_lidar = self.vehicle_from_base @ self._base_from_cloud_frame()
-        first = self._clouds[self._main_topic()][0]
-        ((_, cloud),) = self._fetch([first])
-        pts, _ = self._cloud_points(cloud, first)
-        fields = cloud.fields
-        elev = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
-        incl = None
-        lo, hi = (-0.3, 0.05)
-        if elev.size:
-            lo, hi = (float(np.percentile(elev, 0.5)), float(np.percentile(elev, 99.5)))
-        ring = fields.get("ring")
-        if ring is not None and elev.size:
-            ring = ring[self._valid_mask(cloud)]
-            rings = np.unique(ring)
-            if rings.size >= 2:
-                incl = np.sort(np.array([np.median(elev[ring == r]) for r in rings]))
-                lo, hi = float(incl[0]), float(incl[-1])
-        return {TOP: LidarCalibration(TOP, vehicle_from_lidar, lo, hi, incl)}
 
     # --- poses and frames -------------------------------------------------------------------------------
 
@@ -1037,293 +666,4 @@ class McapSegment:
         """No LiDAR labels in a recording: []."""
         return []
 
-    # --- streaming the big messages ---------------------------------------------------------------------
 
-    def _stream(self, keys: Sequence[tuple[str, int, int]]) -> Iterator[tuple[tuple[str, int, int], Any]]:
-        """Decode and yield ``(key, record)`` for the wanted messages, in log-time order, reading only their
-        topics within their time range."""
-        wanted = set(keys)
-        if not wanted:
-            return
-        topics = sorted({k[0] for k in wanted})
-        start, end = min(k[1] for k in wanted), max(k[1] for k in wanted) + 1
-        occurrence: Counter[tuple[str, int]] = Counter()
-        messages = self._messages(topics, start, end)
-        try:
-            for schema, channel, message in messages:
-                topic, log_ns = channel.topic, int(message.log_time)
-                key = (topic, log_ns, occurrence[(topic, log_ns)])
-                occurrence[(topic, log_ns)] += 1
-                if key in wanted:
-                    wanted.discard(key)
-                    yield key, self._decode(self._kinds[topic], topic, schema, channel, message)
-                    if not wanted:
-                        return
-        finally:
-            messages.close()
-        if wanted:
-            topic, log_ns, _ = min(wanted, key=lambda k: k[1])
-            raise self.error(f"topic {topic} at {_t(log_ns)}: a message of the index was not found again")
-
-    def _fetch(self, entries: Iterable[_Entry]) -> list[tuple[_Entry, Any]]:
-        by_key = {e.key: e for e in entries}
-        return [(by_key[k], rec) for k, rec in self._stream(list(by_key))]
-
-    # --- frames -----------------------------------------------------------------------------------------
-
-    def iter_frames(
-        self,
-        cameras: Iterable[int] = (1,),
-        lasers: Iterable[int] = (1,),
-        timestamps: Iterable[int] | None = None,
-        with_images: bool = True,
-        with_lidar: bool = True,
-    ) -> Iterator[Frame]:
-        """Yield the recording's frames in timestamp order (the Waymo reader's interface).
-
-        Args:
-            cameras: CameraName ids whose images (and poses) each frame carries.
-            lasers: LaserName ids; only TOP (1): the point cloud topics merged.
-            timestamps: only these frames; other messages are not decoded.
-            with_images: when false, each ``CameraImage`` has ``jpeg=b""`` and no image is read.
-            with_lidar: when false, ``Frame.lidar`` is None and no cloud is read.
-
-        Raises:
-            InputError (when called, before the first frame): an unknown timestamp, an unmapped camera or laser,
-            a frame without an image of a wanted camera, without a pose, or (with LiDAR) without a cloud; and while
-            iterating: messages that do not decode, a cloud without x, y, z.
-        """
-        cams = tuple(dict.fromkeys(int(c) for c in cameras))
-        lids = tuple(dict.fromkeys(int(s) for s in lasers)) if with_lidar else ()
-        plan = self._plan(cams, lids, timestamps, with_images)
-        return self._iterate(plan, cams, bool(lids), with_images)
-
-    def _plan(self, cams: tuple[int, ...], lasers: tuple[int, ...], timestamps: Iterable[int] | None,
-              with_images: bool) -> list[tuple[int, dict[int, _Entry], list[_Entry]]]:  # fmt: skip
-        frames = self._frames()
-        want = list(frames["timestamps"])
-        if timestamps is not None:
-            asked = sorted({int(t) for t in timestamps})
-            unknown = [t for t in asked if t not in frames["ok"]]
-            if unknown:
-                raise self.error(f"no frame with timestamp {unknown[0]} (frames are the images on "
-                                 f"{self.config.image_topics[0]})")  # fmt: skip
-            want = asked
-        tables = {cam: self._camera_table(cam) for cam in cams}
-        for laser in lasers:
-            self.lidar_calibration(laser)
-        if lasers:
-            for topic in self._cloud_topics:
-                self._base_from_cloud_frame(topic)
-        plan = []
-        for t in want:
-            if not frames["ok"][t]:
-                raise self.error(f"frame {t} ({_t(frames['stamps_ns'][t])}): no ego pose from {self._track().source}")
-            images = {}
-            for cam in cams:
-                row = tables[cam].get(t)
-                if row is None or row[1] is None:
-                    topic = self.config.image_topics[self.config.camera_ids.index(cam)]
-                    why = "no image" if row is None else "no ego pose at its image"
-                    raise self.error(f"frame {t} ({_t(frames['stamps_ns'][t])}): {why} on {topic} within "
-                                     f"{self.config.max_camera_offset_s} s for camera {_cam(cam)}")  # fmt: skip
-                images[cam] = row[0]
-            cloud: list[_Entry] = []
-            if lasers:
-                main = self._main_topic()
-                if frames["clouds"][main].get(t) is None:
-                    raise self.error(f"frame {t} ({_t(frames['stamps_ns'][t])}): no point cloud on "
-                                     f"{main} within {self.config.max_cloud_offset_s} s")  # fmt: skip
-                # The main LiDAR's cloud, and each other topic's nearest one within the offset (if any).
-                cloud = [frames["clouds"][topic][t] for topic in self._cloud_topics if t in frames["clouds"][topic]]
-            plan.append((t, images if with_images else {}, cloud))
-        return plan
-
-    def _iterate(self, plan: list[tuple[int, dict[int, _Entry], list[_Entry]]], cams: tuple[int, ...],
-                 with_lidar: bool, with_images: bool) -> Iterator[Frame]:  # fmt: skip
-        frames = self._frames()
-        tables = {cam: self._camera_table(cam) for cam in cams}
-        cfg = self.config
-        readout_of = {cam: (cfg.readout_s[cfg.camera_ids.index(cam)] if cfg.readout_s else 0.0) for cam in cams}
-        needed: Counter[tuple[str, int, int]] = Counter()
-        for _, images, cloud in plan:
-            for e in (*images.values(), *cloud):
-                needed[e.key] += 1
-        stream = self._stream(list(needed))
-        buffer: dict[tuple[str, int, int], Any] = {}
-        queue = deque(plan)
-        while queue:
-            t, images, cloud = queue.popleft()
-            keys = [e.key for e in images.values()] + [e.key for e in cloud]
-            for key in keys:
-                while key not in buffer:
-                    try:
-                        k, rec = next(stream)
-                    except StopIteration:
-                        raise self.error(f"frame {t}: message {key} not found again") from None
-                    buffer[k] = rec
-            world_from_vehicle = frames["poses"][t]
-            cam_images = {}
-            for cam in cams:
-                entry, pose, vel, ang = tables[cam][t]
-                data = buffer[entry.key].data if with_images else b""
-                stamp_s = entry.stamp_ns / 1e9
-                # Rolling shutter (pipeline file): the stamp is when the first row or column is read; no exposure
-                # time is known, so shutter = 0 and readout_done = trigger + readout. Global: readout 0.
-                readout = readout_of[cam]
-                cam_images[cam] = CameraImage(
-                    camera=cam, jpeg=data, world_from_vehicle=pose.copy(), pose_timestamp_s=stamp_s,
-                    linear_velocity_mps=np.zeros(3) if vel is None else vel.copy(),
-                    angular_velocity_radps=np.zeros(3) if ang is None else ang.copy(),
-                    shutter_s=0.0, trigger_time_s=stamp_s, readout_done_time_s=stamp_s + readout,
-                )  # fmt: skip
-            lidar = None
-            if with_lidar and cloud:
-                lidar = self._lidar_points([(buffer[e.key], e) for e in cloud], world_from_vehicle)
-            for key in keys:
-                needed[key] -= 1
-                if needed[key] == 0:
-                    buffer.pop(key, None)
-            yield Frame(segment=self.name, timestamp_us=t, world_from_vehicle=world_from_vehicle.copy(),
-                        cameras=cam_images, lidar=lidar, stats=None)  # fmt: skip
-        stream.close()
-
-    # --- LiDAR ------------------------------------------------------------------------------------------
-
-    def _valid_mask(self, cloud: CloudMsg) -> np.ndarray:
-        f = cloud.fields
-        xyz = np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float64)
-        return np.all(np.isfinite(xyz), axis=1) & np.any(xyz != 0.0, axis=1)
-
-    def _cloud_points(self, cloud: CloudMsg, entry: _Entry) -> tuple[np.ndarray, np.ndarray]:
-        """Valid points (N, 3) float64 in the cloud's frame and their times (N,) int64 ns."""
-        missing = [c for c in "xyz" if c not in cloud.fields]
-        if missing:
-            raise self.error(f"topic {entry.topic} at {_t(entry.stamp_ns)}: the cloud has no field "
-                             f"{', '.join(missing)} (fields: {', '.join(cloud.fields) or 'none'})")  # fmt: skip
-        valid = self._valid_mask(cloud)
-        f = cloud.fields
-        pts = np.stack([f["x"][valid], f["y"][valid], f["z"][valid]], axis=1).astype(np.float64)
-        pts = pts @ cloud.frame_from_cloud[:3, :3].T + cloud.frame_from_cloud[:3, 3]
-        times = np.full(pts.shape[0], entry.stamp_ns, dtype=np.int64)
-        name, unit = self.config.point_time_field, self.config.point_time_unit
-        if name and name in f:
-            raw = f[name][valid]
-            if unit == "offset_ns":
-                times = entry.stamp_ns + raw.astype(np.int64)
-            elif unit == "offset_s":
-                times = entry.stamp_ns + np.round(raw.astype(np.float64) * 1e9).astype(np.int64)
-            elif unit == "absolute_ns":
-                times = raw.astype(np.int64)
-            else:
-                times = np.round(raw.astype(np.float64) * 1e9).astype(np.int64)
-        return pts, times
-
-    def _lidar_points(self, clouds: list[tuple[CloudMsg, _Entry]], world_from_vehicle: np.ndarray) -> LidarPoints:
-        """The clouds of one frame (the main LiDAR's first) in its ``vehicle`` frame, each point carried through
-        ``world`` with the pose at its own time, merged; ``laser`` is 1 for the main topic, 2, 3 ... for the
-        others in :attr:`_cloud_topics` order."""
-        vehicle_from_world = invert_rigid(world_from_vehicle)
-        parts, tags = [], []
-        for cloud, entry in clouds:
-            pts, times = self._cloud_points(cloud, entry)
-            base_from_cloud = self._base_from_cloud_frame(entry.topic)
-            uniq, inverse = np.unique(times, return_inverse=True)
-            world_from_base, ok = self._track().at(uniq)
-            rel = np.einsum("ij,njk,kl->nil", vehicle_from_world, np.nan_to_num(world_from_base), base_from_cloud)
-            keep = ok[inverse]
-            idx = inverse[keep]
-            p = pts[keep]
-            parts.append(np.einsum("nij,nj->ni", rel[idx, :3, :3], p) + rel[idx, :3, 3])
-            tags.append(np.full(p.shape[0], min(self._cloud_topics.index(entry.topic) + 1, 127), np.int8))
-        out = np.concatenate(parts) if parts else np.zeros((0, 3))
-        n = out.shape[0]
-        laser = np.concatenate(tags) if tags else np.zeros(0, np.int8)
-        return LidarPoints(points_vehicle=out, laser=laser, return_index=np.ones(n, np.int8), labels=None)
-
-    # --- the base frame's height above the road -----------------------------------------------------------
-
-    def base_height(self) -> dict[str, Any]:
-        """The base frame's height above the road and how it was found.
-
-        Returns:
-            ``base_height_m`` (the height used), ``base_height_method`` (``given``: the pipeline file's
-            ``base_height_m``; ``lidar_ground``: estimated), and the estimate's figures when there is one:
-            ``lidar_ground_height_m``, ``lidar_ground_spread_m`` (median absolute deviation over the clouds),
-            ``lidar_ground_clouds``, ``lidar_ground_points``.
-
-        Raises:
-            InputError: no height given and too few ground points in the first clouds to estimate one.
-        """
-        return dict(self._cached("base_height", self._find_base_height))
-
-    def _find_base_height(self) -> dict[str, Any]:
-        cfg = self.config
-        given = cfg.base_height_m
-        estimate = self._estimate_ground()
-        out: dict[str, Any] = {}
-        if estimate is not None:
-            out = {f"lidar_ground_{k}": v for k, v in estimate.items()}
-        if given is not None:
-            out.update(base_height_m=float(given), base_height_method="given")
-            if estimate is not None and abs(estimate["height_m"] - given) > cfg.max_ground_offset_m:
-                self.warn(f"the given base_height_m = {given:.3f} m of {cfg.base_frame} disagrees with the LiDAR "
-                          f"ground, which lies {estimate['height_m']:.3f} m below it (by "
-                          f"{abs(estimate['height_m'] - given):.3f} m, more than max_ground_offset_m = "
-                          f"{cfg.max_ground_offset_m} m); the given value is used")  # fmt: skip
-            return out
-        if estimate is None:
-            main = self._main_topic()
-            raise self.error(f"topic {main}: cannot estimate the height of {cfg.base_frame} above the road: fewer "
-                             f"than {_GROUND_MIN_POINTS} ground points under and ahead of the vehicle in the clouds "
-                             f"of the first {cfg.ground_estimate_s} s; set base_height_m")  # fmt: skip
-        out.update(base_height_m=float(estimate["height_m"]), base_height_method="lidar_ground")
-        return out
-
-    def _estimate_ground(self) -> dict[str, Any] | None:
-        """The road's depth below the base frame's origin, from the main LiDAR's clouds of the first
-        ``ground_estimate_s`` seconds (at most :data:`_GROUND_MAX_CLOUDS`, evenly spaced), or None.
-
-        Per cloud, in the base frame (static extrinsic; no pose needed, so a car standing still is no different):
-        the points in the box under and ahead of the car, the most populated height bin as a first guess, then a
-        plane ``z = a + b x + c y`` fitted to the points near it, three times with a band shrinking to three
-        median absolute deviations (outliers: cars, curbs, vegetation); the road lies ``-a`` below the origin
-        (the plane's height under it, whatever the car's pitch and roll). The median over the clouds is the
-        estimate.
-        """
-        self._load()
-        main = self._main_topic()
-        entries = self._clouds[main]
-        first = entries[0].stamp_ns
-        early = [e for e in entries if e.stamp_ns <= first + self.config.ground_estimate_s * 1e9]
-        pick = np.unique(np.round(np.linspace(0, len(early) - 1, min(len(early), _GROUND_MAX_CLOUDS))).astype(int))
-        base_from_cloud = self._base_from_cloud_frame(main)
-        heights, points = [], 0
-        x0, x1, half = _GROUND_BOX
-        for entry, cloud in self._fetch([early[i] for i in pick]):
-            pts, _ = self._cloud_points(cloud, entry)
-            p = pts @ base_from_cloud[:3, :3].T + base_from_cloud[:3, 3]
-            p = p[(p[:, 0] > x0) & (p[:, 0] < x1) & (np.abs(p[:, 1]) < half) & (np.abs(p[:, 2]) < 5.0)]
-            if p.shape[0] < _GROUND_MIN_POINTS:
-                continue
-            hist, edges = np.histogram(p[:, 2], bins=np.arange(-5.0, 5.0 + _GROUND_BIN_M, _GROUND_BIN_M))
-            centre = 0.5 * (edges[hist.argmax()] + edges[hist.argmax() + 1])
-            band, coef, inliers = _GROUND_BAND_M, np.array([centre, 0.0, 0.0]), np.zeros(0)
-            for _ in range(3):
-                pred = coef[0] + coef[1] * p[:, 0] + coef[2] * p[:, 1]
-                inliers = np.flatnonzero(np.abs(p[:, 2] - pred) < band)
-                if inliers.size < _GROUND_MIN_POINTS:
-                    break
-                q = p[inliers]
-                coef = np.linalg.lstsq(np.column_stack([np.ones(q.shape[0]), q[:, 0], q[:, 1]]), q[:, 2], rcond=None)[0]
-                res = q[:, 2] - (coef[0] + coef[1] * q[:, 0] + coef[2] * q[:, 1])
-                band = max(_GROUND_MIN_BAND_M, 3.0 * 1.4826 * float(np.median(np.abs(res))))
-            if inliers.size >= _GROUND_MIN_POINTS:
-                heights.append(-float(coef[0]))
-                points += int(inliers.size)
-        if not heights:
-            return None
-        h = np.array(heights)
-        med = float(np.median(h))
-        return {"height_m": round(med, 6), "spread_m": round(float(np.median(np.abs(h - med))), 6),
-                "clouds": len(heights), "points": points}  # fmt: skip
