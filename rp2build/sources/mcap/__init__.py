@@ -4,6 +4,9 @@ Public API: :class:`McapDataset`, :class:`McapSegment` (the Waymo reader's inter
 :mod:`rp2build.sources.mcap.reader`), message decoding of both families in :mod:`.messages`, the transform tree
 in :mod:`.tf`, ROS 2 message definitions for writers in :mod:`.ros2_msgs`.
 
+The segment's parts: record reading and footer recovery in :mod:`.recording`, calibrations (over time) in
+:mod:`.calibration`, frame streaming and decoding in :mod:`.frames`, the ground height in :mod:`.ground`.
+
 Note: inside this package ``import mcap`` still means the ``mcap`` library (absolute imports).
 """
 
