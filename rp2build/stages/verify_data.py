@@ -33,7 +33,11 @@ split:
   with at least ``EDGE_MIN_SENSITIVITY`` px of motion per metre of shift count.
 
 A segment (or sample) with too little texture or motion for a check is "not checkable" with its reason
-(``Report.unchecked``), never passed silently.
+(``Report.unchecked``), never passed silently. So are ``data_photometric`` and ``data_warp`` on a segment whose
+``stats`` say ``Night`` or ``rain`` (:func:`lighting_moves`): the car's own headlights and the mirror of a wet
+road move with the camera, so brightness is not constant between frames and a correct warp need not lower the
+road error (measured on the mini dataset: a night segment whose warped road error exceeds the unwarped one at
+the true geometry, in a global-shutter build as in a rolling-shutter one).
 
 Convention: the road map of a pair is one pluggable function, :data:`WARP` (``warp(image_source, geometry)``
 -> the warped source, ``I_s^w(p) = I_s(q(p))``); the default, :func:`road_warp`, is the map the stored
@@ -308,6 +312,7 @@ class _Segment:
     edge_scores: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(LIDAR_SHIFTS_M.size))  # summed
     edge_points: int = 0  # static depth-edge points used
     edge_moving: int = 0  # depth-edge points left out as moving (or not telling)
+    lighting: str | None = None  # why the road's brightness is not constant between frames (None: it is)
 
 
 def _road_pixels(row: dict[str, Any], W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
@@ -476,7 +481,7 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any, 
     _lidar_edges(row, g, grey_t, grey_s, seg)
 
     rr, cc = _road_pixels(row, W, H)
-    if rr.size == 0:
+    if rr.size == 0 or seg.lighting is not None:
         return
     ones = np.full((H, W), 255, np.uint8)
     geometries = {"stored": g, **{name: f(g) for name, f in PERTURBATIONS.items()}}
@@ -585,9 +590,28 @@ def _offroad_rolling(
     seg.offroad_zero.append(np.abs(at_t - _sample(sw, pts[ok, 0], pts[ok, 1])))
 
 
+def lighting_moves(time_of_day: str | None, weather: str | None) -> str | None:
+    """Why the road's appearance is not constant between two frames a tenth of a second apart, or None.
+
+    At night the road is lit by the car's own headlights (the light moves with the camera, so the road's
+    brightness moves with the image, not with the road); in rain the wet road mirrors the scene (reflections
+    move with the viewpoint). Either breaks the brightness constancy that the photometric checks rest on: a
+    correct warp may then not lower the road error, and its optimum may sit away from the true geometry.
+    """
+    if time_of_day == "Night":
+        return "night: the road is lit by the car's own headlights, which move with the camera"
+    if weather == "rain":
+        return "rain: the wet road mirrors the scene, and its reflections move with the viewpoint"
+    return None
+
+
 def _conclude(where: str, seg: _Segment, report: Any, config: Any) -> None:
-    # Photometric optimum.
-    if seg.photometric_samples == 0:
+    # Photometric optimum (and the per-sample warp check, skipped with it).
+    if seg.lighting is not None:
+        for check in ("data_photometric", "data_warp"):
+            report.unchecked.append((where, check, f"brightness is not constant between frames ({seg.lighting}); "
+                                                   "the geometry is checked by the LiDAR edges and the identities"))
+    elif seg.photometric_samples == 0:
         report.unchecked.append((where, "data_photometric", "no sample with road ground truth and enough motion "
                                                             "or texture"))  # fmt: skip
     else:
@@ -681,7 +705,7 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
             "sample_id", "intrinsics", "target_from_source", "plane_normal_source", "camera_height_source_m",
             "width", "height", "image_target", "image_source", "image_source_warped", "gt_u_px", "gt_v_px",
             "gt_depth_m", "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera",
-            "plane_source", *SHUTTER_COLUMNS] if c in present]))  # fmt: skip
+            "plane_source", "time_of_day", "weather", *SHUTTER_COLUMNS] if c in present]))  # fmt: skip
     except (OSError, ValueError, KeyError, pa.ArrowException) as exc:  # the schema check names the defect
         report.unchecked.append((rel, "data", f"shard not readable for the data checks: {exc}"))
         return
@@ -695,6 +719,7 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
 
     cameras = camera_calibrations(out, shard.parent.name, shard.stem)
     seg = _Segment()
+    seg.lighting = next((why for r in rows if (why := lighting_moves(r.get("time_of_day"), r.get("weather")))), None)
     for i in keep:
         try:
             _check_sample(rows[i], seg, report, config, cameras.get(int(rows[i]["camera"])))

@@ -294,3 +294,10 @@ def test_the_lidar_edge_check_leaves_out_objects_moving_with_the_car():
     verify_data._lidar_edges(_box_truth(g.K, g.width, g.height, 0.0), g, _render(g.K, g.width, g.height, 0.0),
                              _render(g.K, g.width, g.height, -1.0, box_shift_m=-1.0), seg)  # fmt: skip
     assert seg.edge_moving > 0 and seg.edge_points < seg.edge_moving / 4
+
+
+def test_night_and_rain_leave_the_photometric_checks_not_checkable():
+    assert verify_data.lighting_moves("Day", "sunny") is None
+    assert verify_data.lighting_moves(None, None) is None
+    assert "headlights" in verify_data.lighting_moves("Night", "sunny")
+    assert "wet road" in verify_data.lighting_moves("Dawn/Dusk", "rain")
