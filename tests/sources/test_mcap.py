@@ -41,6 +41,7 @@ from rp2build.sources.waymo_v2 import WaymoV2Dataset
 from rp2build.stages import build_samples, extract, fit_planes, make_splits, verify
 from rp2build.synthetic import SynthConfig, run
 from rp2build.synthetic.mcap_writer import FOXGLOVE, ROS2, ROS2_BASE_HEIGHT_M, mcap_config, recording_path
+from tests.stages.samples_helpers import truth_agreement
 
 DRIVE = dict(frames=6, width=320, height=214, grade_percent=3.0, cross_slope_percent=1.5, seed=7, progress=False,
              global_shutter=True)  # the MCAP recording carries no shutter model: compare like with like
@@ -379,48 +380,6 @@ LENS_DRIVE = dict(frames=4, width=320, height=214, moving_cars=0, grade_percent=
                   format="mcap-ros2")  # fmt: skip
 
 
-def mcap_truth_agreement(root: Path, out: Path) -> tuple[int, int, np.ndarray]:
-    """``(GT points off the truth depth by > max(10 cm, 2 %), GT points, |H p_s - p_t| of truth road points)``
-    of every sample of ``out`` (as ``tests/stages/samples_helpers.truth_agreement``; MCAP frames are the FRONT
-    image stamps, so a sample's frame is found by the truth's camera exposure time)."""
-    from rp2build.geometry.plane import plane_in_camera
-    from rp2build.synthetic import load_truth, raycast_depth
-
-    bad_total = total = 0
-    errors = []
-    cols = ["camera", "timestamp_target_us", "timestamp_source_us", "intrinsics", "width", "height", "gt_u_px",
-            "gt_v_px", "gt_depth_m", "homography"]  # fmt: skip
-    for shard in sorted((out / "samples").glob("*/*.parquet")):
-        truth = load_truth(root, shard.parent.name, shard.stem)
-        for row in iter_sample_rows(shard, columns=cols):
-            cam = int(row["camera"])
-            exposure_us = [int(np.floor(t * 1e6 + 1e-3)) for t in truth.camera_pose_timestamp_s(cam)]
-            i = exposure_us.index(int(row["timestamp_target_us"]))
-            j = exposure_us.index(int(row["timestamp_source_us"]))
-            K = np.asarray(row["intrinsics"]).reshape(3, 3)
-            W, H = int(row["width"]), int(row["height"])
-            wfo_t, wfo_s = truth.world_from_optical(i, cam), truth.world_from_optical(j, cam)
-            depth = raycast_depth(truth, invert_rigid(wfo_t), K, W, H, time_s=truth.camera_pose_timestamp_s(cam)[i])
-            want = depth[np.rint(row["gt_v_px"]).astype(int), np.rint(row["gt_u_px"]).astype(int)]
-            bad = ~(np.abs(row["gt_depth_m"] - want) <= np.maximum(0.1, 0.02 * want))
-            bad_total += int(bad.sum())
-            total += bad.size
-            plane_s = plane_in_camera(truth.plane(j), invert_rigid(wfo_s))
-            vv, uu = np.mgrid[0:H:2, 0:W:2]
-            p_s = np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64)
-            rays = np.column_stack([p_s, np.ones(len(p_s))]) @ np.linalg.inv(K).T
-            den = rays @ plane_s.normal
-            hit = den > plane_s.height_m / 80.0
-            X_s = rays[hit] * (plane_s.height_m / den[hit])[:, None]
-            X_t = (X_s @ wfo_s[:3, :3].T + wfo_s[:3, 3] - wfo_t[:3, 3]) @ wfo_t[:3, :3]
-            p_t = X_t[:, :2] / X_t[:, 2:3] @ np.diag([K[0, 0], K[1, 1]]) + K[:2, 2]
-            seen = (X_t[:, 2] > 0) & (p_t[:, 0] > -0.5) & (p_t[:, 0] < W - 0.5) & (p_t[:, 1] > -0.5) & (
-                p_t[:, 1] < H - 0.5)  # fmt: skip
-            errors.append(np.linalg.norm(apply_homography(row["homography"].reshape(3, 3), p_s[hit][seen])
-                                         - p_t[seen], axis=1))  # fmt: skip
-    return bad_total, total, np.concatenate(errors)
-
-
 def image_offsets_px(spec, out: Path) -> np.ndarray:
     """Local shifts (px) between each sample's stored target image and the same view rendered directly through
     a pinhole camera with the stored K: (N, 2) over a grid of patches of every sample (phase correlation)."""
@@ -485,7 +444,7 @@ def test_lenses_and_corner_lidars_build_with_defaults_and_agree_with_the_truth(l
         assert source["point_cloud_topics"][0] == "/lidar/top/points"  # the densest is the main LiDAR
         seg_json = json.loads((b["out"] / "extract" / "training" / b["segment"] / "segment.json").read_text())
         assert seg_json["cameras"]["1"].get("distortion_model", "plumb_bob") == lens
-        bad, total, h_err = mcap_truth_agreement(b["root"], b["out"])
+        bad, total, h_err = truth_agreement(b["root"], b["out"], by_exposure=True)
         shifts = image_offsets_px(b["spec"], b["out"])
         bias = float(np.abs(np.median(shifts, axis=0)).max())  # a lens undone wrongly shifts the image
         figures[lens] = (bad / total, float(np.percentile(h_err, 95)), bias,

@@ -92,8 +92,9 @@ def perturb_homography(index: int, delta: float = 1e-4) -> Callable[[list[dict]]
     return change
 
 
-def truth_agreement(root: Path, out: Path) -> tuple[int, int, np.ndarray]:
-    """Ground truth of every sample against the synthetic truth.
+def truth_agreement(root: Path, out: Path, by_exposure: bool = False) -> tuple[int, int, np.ndarray]:
+    """Ground truth of every sample against the synthetic truth (``by_exposure``: a sample's frames are found by
+    the truth's camera exposure time, as MCAP samples are stamped by their images; else by the frame timestamp).
 
     Returns:
         ``(disagreeing, total, homography_errors_px)``: GT points whose depth differs from the truth's depth at
@@ -112,9 +113,12 @@ def truth_agreement(root: Path, out: Path) -> tuple[int, int, np.ndarray]:
             "gt_v_px", "gt_depth_m", "homography"]  # fmt: skip
     for shard in shards(out):
         truth = load_truth(root, shard.parent.name, shard.stem)
-        stamps = [int(t) for t in truth.timestamps_us]
         for row in iter_sample_rows(shard, columns=cols):
             cam = int(row["camera"])
+            if by_exposure:
+                stamps = [int(np.floor(t * 1e6 + 1e-3)) for t in truth.camera_pose_timestamp_s(cam)]
+            else:
+                stamps = [int(t) for t in truth.timestamps_us]
             i, j = stamps.index(int(row["timestamp_target_us"])), stamps.index(int(row["timestamp_source_us"]))
             K = np.asarray(row["intrinsics"]).reshape(3, 3)
             W, H = int(row["width"]), int(row["height"])
