@@ -49,7 +49,7 @@ import numpy as np
 from rp2build.config import VerifyConfig
 from rp2build.errors import Rp2Error, SchemaError, StageError
 from rp2build.geometry import rolling_shutter as rs
-from rp2build.geometry.camera import PLUMB_BOB, Intrinsics, project, unproject
+from rp2build.geometry.camera import Intrinsics, project, unproject
 from rp2build.geometry.checks import as_camera_matrix
 from rp2build.geometry.frames import check_rigid
 from rp2build.geometry.parallax import apply_homography, depth_height_from_gamma, residual_flow
@@ -59,6 +59,7 @@ from rp2build.records import CAMERA_NAMES, SEMANTIC_CLASSES
 from rp2build.scenes import SCENES
 from rp2build.schemas import SAMPLE_SCHEMA, validate_table
 from rp2build.stages import verify_data
+from rp2build.stages.verify_data import camera_calibrations
 from rp2build.stages.verify_moving import check_moving
 
 #: Manifest name of each Waymo split folder (as make-splits writes them).
@@ -282,23 +283,6 @@ def is_rolling_shutter(row: dict[str, Any]) -> bool:
     return float(row.get("readout_duration_target_s") or 0.0) > 0.0 or float(
         row.get("readout_duration_source_s") or 0.0
     ) > 0.0
-
-
-def camera_calibrations(out: Path, split: str, segment: str) -> dict[int, Intrinsics]:
-    """Raw intrinsics of every camera of an extracted segment (``OUT/extract/<split>/<segment>/segment.json``);
-    {} when the segment has no extract output."""
-    path = out / "extract" / split / segment / "segment.json"
-    if not path.is_file():
-        return {}
-    cams = read_json(path).get("cameras") or {}
-    out_cams = {}
-    for key, c in cams.items():
-        out_cams[int(key)] = Intrinsics.from_waymo(
-            float(c["f_u_px"]), float(c["f_v_px"]), float(c["c_u_px"]), float(c["c_v_px"]),
-            np.asarray(c["distortion"], dtype=np.float64), int(c["width_px"]), int(c["height_px"]),
-            c.get("distortion_model", PLUMB_BOB),
-        )  # fmt: skip
-    return out_cams
 
 
 def check_rolling_shutter(

@@ -71,8 +71,9 @@ import pyarrow.parquet as pq
 
 from rp2build.errors import Rp2Error
 from rp2build.geometry import rolling_shutter as rs
-from rp2build.geometry.camera import Intrinsics
+from rp2build.geometry.camera import PLUMB_BOB, Intrinsics
 from rp2build.geometry.parallax import residual_flow, road_homography
+from rp2build.io.atomic import read_json
 from rp2build.io.samples import decode_image, iter_sample_rows
 from rp2build.records import ROAD_CLASSES
 
@@ -692,6 +693,23 @@ SHUTTER_COLUMNS = tuple(f"{c}_{w}{unit}" for w in ("target", "source") for c, un
     ("linear_velocity", "_mps"), ("vehicle_origin", "_m")))  # fmt: skip
 
 
+def camera_calibrations(out: Path, split: str, segment: str) -> dict[int, Intrinsics]:
+    """Raw intrinsics of every camera of an extracted segment (``OUT/extract/<split>/<segment>/segment.json``);
+    {} when the segment has no extract output."""
+    path = out / "extract" / split / segment / "segment.json"
+    if not path.is_file():
+        return {}
+    cams = read_json(path).get("cameras") or {}
+    out_cams = {}
+    for key, c in cams.items():
+        out_cams[int(key)] = Intrinsics.from_waymo(
+            float(c["f_u_px"]), float(c["f_v_px"]), float(c["c_u_px"]), float(c["c_v_px"]),
+            np.asarray(c["distortion"], dtype=np.float64), int(c["width_px"]), int(c["height_px"]),
+            c.get("distortion_model", PLUMB_BOB),
+        )  # fmt: skip
+    return out_cams
+
+
 def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
     """Every data check of one shard (one segment); failures and not-checkable notes go to ``report``.
 
@@ -715,8 +733,6 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
     keep = range(len(rows))
     if config.data_samples and len(rows) > config.data_samples:
         keep = sorted({int(i) for i in np.linspace(0, len(rows) - 1, config.data_samples).round()})
-    from rp2build.stages.verify import camera_calibrations  # verify imports this module
-
     cameras = camera_calibrations(out, shard.parent.name, shard.stem)
     seg = _Segment()
     seg.lighting = next((why for r in rows if (why := lighting_moves(r.get("time_of_day"), r.get("weather")))), None)

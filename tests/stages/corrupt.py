@@ -250,7 +250,7 @@ def rewrite_rows(shard: Path, change: Callable[[dict], dict]) -> None:
     from rp2build.io.samples import iter_sample_rows, write_shard
 
     if getattr(change, "needs_raw", False):
-        from rp2build.stages.verify import camera_calibrations
+        from rp2build.stages.verify_data import camera_calibrations
 
         cams = camera_calibrations(shard.parents[2], shard.parent.name, shard.stem)
         rows = [change(r, cams.get(int(r["camera"]))) for r in iter_sample_rows(shard)]
