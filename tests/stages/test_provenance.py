@@ -63,6 +63,16 @@ def _moved_input(first, tmp_path):
     return inp, dst
 
 
+def _own_input_build(first, tmp_path):
+    """A build of a private copy of the input (it may be changed): ``(input, out, toml)``."""
+    inp = tmp_path / "input"
+    shutil.copytree(first[0], inp, copy_function=shutil.copy2)
+    out = tmp_path / "out"
+    toml = _toml(tmp_path / "a.toml")
+    assert _run(inp, out, toml) == 0
+    return inp, out, toml
+
+
 def test_an_unchanged_rerun_touches_nothing(first, tmp_path, capsys):
     inp, out = _moved_input(first, tmp_path)
     before = _state(out)
@@ -115,12 +125,7 @@ def test_a_changed_fit_planes_setting_redoes_planes_and_samples_not_extract(firs
 
 
 def test_a_changed_input_file_redoes_only_that_segment(first, tmp_path, capsys):
-    inp0, out0 = first
-    inp = tmp_path / "input"
-    shutil.copytree(inp0, inp, copy_function=shutil.copy2)
-    out = tmp_path / "out"
-    toml = _toml(tmp_path / "a.toml")
-    assert _run(inp, out, toml) == 0
+    inp, out, toml = _own_input_build(first, tmp_path)
     before = _state(out)
     stats = sorted((inp / "training" / "stats").glob("*.parquet"))[0]
     segment = stats.stem
@@ -136,12 +141,7 @@ def test_a_changed_input_file_redoes_only_that_segment(first, tmp_path, capsys):
 
 
 def test_a_removed_segment_leaves_dataset_json_and_the_manifests(first, tmp_path, capsys):
-    inp0, _ = first
-    inp = tmp_path / "input"
-    shutil.copytree(inp0, inp, copy_function=shutil.copy2)
-    out = tmp_path / "out"
-    toml = _toml(tmp_path / "a.toml")
-    assert _run(inp, out, toml) == 0
+    inp, out, toml = _own_input_build(first, tmp_path)
     gone = sorted(p.stem for p in (inp / "validation" / "camera_image").glob("*.parquet"))[0]
     for f in (inp / "validation").glob(f"*/{gone}.parquet"):
         f.unlink()
@@ -160,12 +160,7 @@ def test_a_removed_segment_leaves_dataset_json_and_the_manifests(first, tmp_path
 
 
 def test_a_broken_then_repaired_input_is_dropped_then_re_extracted(first, tmp_path, capsys):
-    inp0, _ = first
-    inp = tmp_path / "input"
-    shutil.copytree(inp0, inp, copy_function=shutil.copy2)
-    out = tmp_path / "out"
-    toml = _toml(tmp_path / "a.toml")
-    assert _run(inp, out, toml) == 0
+    inp, out, toml = _own_input_build(first, tmp_path)
     pose_file = sorted((inp / "training" / "vehicle_pose").glob("*.parquet"))[0]
     segment = pose_file.stem
     kept = tmp_path / "kept.parquet"
