@@ -374,9 +374,10 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
     W, H = g.width, g.height
     u, v = np.asarray(row["gt_u_px"], np.float64), np.asarray(row["gt_v_px"], np.float64)
     z = np.asarray(row["gt_depth_m"], np.float64)
+    moving = _moving_points(row, u.size)
     col, rr = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
     inside = (col >= 0) & (col < W) & (rr >= 0) & (rr < H) & (z > 0) & np.isfinite(z)
-    u, v, z, col, rr = u[inside], v[inside], z[inside], col[inside], rr[inside]
+    u, v, z, col, rr, moving = u[inside], v[inside], z[inside], col[inside], rr[inside], moving[inside]
     if u.size == 0:
         return
     a, b = _depth_edges(col, rr, z, W, H)
@@ -410,7 +411,7 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
             err_still += np.abs(at_t - _sample(blur_s, pu + du, pv + dv))
     ok = np.isfinite(qu) & np.isfinite(qv) & front & (np.hypot(qu - pu, qv - pv) >= EDGE_MIN_FLOW_PX)
     ok &= (qu >= BORDER_PX) & (qu <= W - 1 - BORDER_PX) & (qv >= BORDER_PX) & (qv <= H - 1 - BORDER_PX)
-    static = ok & (err_static < err_still)
+    static = ok & (err_static < err_still) & ~moving[a]  # a moving box's edge is not where the camera puts it
     seg.edge_moving += int(a.size - static.sum())
     a = a[static]
     if a.size == 0:
@@ -456,6 +457,19 @@ def _peak_shift(curve: np.ndarray) -> float:
         step = float(LIDAR_SHIFTS_M[k + 1] - LIDAR_SHIFTS_M[k])
         return float(LIDAR_SHIFTS_M[k]) + (0.5 * (lo - hi) / den * step if den < 0 else 0.0)
     return float(LIDAR_SHIFTS_M[k])
+
+
+def _moving_points(row: dict[str, Any], n: int) -> np.ndarray:
+    """(n,) bool: the ground-truth points in a moving object's box (``gt_moving``, from ``lidar_box`` tracks); all
+    False when the shard has no such column. Labels mark movable classes only on labelled frames (Waymo labels
+    2 Hz of its 10 Hz frames); ``gt_moving`` marks what moves on every frame."""
+    moving = row.get("gt_moving")
+    if moving is None:
+        return np.zeros(n, bool)
+    moving = np.asarray(moving)
+    if moving.shape != (n,):
+        raise Rp2Error(f"gt_moving has {moving.size} entries for {n} ground-truth points")
+    return moving == 1
 
 
 def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any, raw: Intrinsics | None = None) -> None:
@@ -513,7 +527,7 @@ def _check_sample(row: dict[str, Any], seg: _Segment, report: Any, config: Any, 
     # Off-road consistency: static points with clear parallax, in the stored warped source.
     u, v = np.asarray(row["gt_u_px"], np.float64), np.asarray(row["gt_v_px"], np.float64)
     h, gamma = np.asarray(row["gt_height_m"], np.float64), np.asarray(row["gt_gamma"], np.float64)
-    pick = (h > OFFROAD_MIN_HEIGHT_M) & ~np.isin(label, DYNAMIC_CLASSES)
+    pick = (h > OFFROAD_MIN_HEIGHT_M) & ~np.isin(label, DYNAMIC_CLASSES) & ~_moving_points(row, u.size)
     if np.any(pick) and g.rolling:
         stored_w = _grey(decode_image(row["image_source_warped"]))
         _offroad_rolling(np.column_stack([u[pick], v[pick]]), gamma[pick], g, grey_t, stored_w, seg, config)
@@ -722,7 +736,7 @@ def check_data(shard: Path, out: Path, config: Any, report: Any) -> None:
         rows = list(iter_sample_rows(shard, columns=[c for c in [
             "sample_id", "intrinsics", "target_from_source", "plane_normal_source", "camera_height_source_m",
             "width", "height", "image_target", "image_source", "image_source_warped", "gt_u_px", "gt_v_px",
-            "gt_depth_m", "gt_height_m", "gt_gamma", "gt_label", "timestamp_target_us", "camera",
+            "gt_depth_m", "gt_height_m", "gt_gamma", "gt_label", "gt_moving", "timestamp_target_us", "camera",
             "plane_source", "time_of_day", "weather", *SHUTTER_COLUMNS] if c in present]))  # fmt: skip
     except (OSError, ValueError, KeyError, pa.ArrowException) as exc:  # the schema check names the defect
         report.unchecked.append((rel, "data", f"shard not readable for the data checks: {exc}"))

@@ -301,3 +301,31 @@ def test_night_and_rain_leave_the_photometric_checks_not_checkable():
     assert verify_data.lighting_moves(None, None) is None
     assert "headlights" in verify_data.lighting_moves("Night", "sunny")
     assert "wet road" in verify_data.lighting_moves("Dawn/Dusk", "rain")
+
+
+def test_points_in_moving_boxes_stay_out_of_the_off_road_check(clean, tmp_path):
+    """Labels mark movable classes on labelled frames only; ``gt_moving`` (the boxes' tracks) on every frame. Off-road
+    points whose gamma does not explain the images fail the check, unless ``gt_moving`` says they move."""
+    from rp2build.stages.verify_data import OFFROAD_MIN_HEIGHT_M
+
+    def wrong_gamma(mark_moving):
+        def change(row):
+            h = np.asarray(row["gt_height_m"], np.float64)
+            off = h > OFFROAD_MIN_HEIGHT_M
+            g = np.asarray(row["gt_gamma"], np.float32).copy()
+            g[off] *= 3.0  # their u_res is three times the parallax the images show
+            out = {**row, "gt_gamma": g, "gt_label": np.zeros(h.size, np.int8)}  # an unlabelled frame
+            if mark_moving:
+                out["gt_moving"] = off.astype(np.int8)
+            return out
+
+        return change
+
+    results = {}
+    for mark in (False, True):
+        out = copy_out(clean, tmp_path / f"out_{mark}")
+        shard = [s for s in shards(out) if s.parent.name == "training"][0]
+        corrupt.rewrite_rows(shard, wrong_gamma(mark))
+        report = verify.verify(VerifyConfig(out=str(out), check_images=False))
+        results[mark] = (f"training/{shard.stem}", "data_offroad") in {(w, c) for w, c, _ in report.failures}
+    assert results == {False: True, True: False}
