@@ -12,16 +12,21 @@ MINI_INPUT := $(MINI)/waymo_v2
 MINI_OUT := $(MINI)/dataset
 BENCH := build/bench
 ACCURACY := build/accuracy
+# The check-shards preset (synth --preset check, pipelines/check_shards.toml): 10 segments of 10 frames.
+CHECK := build/check
 # The named configuration of `make accuracy`: a rolling-shutter FRONT drive at 20 m/s (20 frames, 960x640).
 ACCURACY_SYNTH := --frames 20 --width 960 --height 640 --speed-mps 20 --seed 1 --split training
 
-.PHONY: help setup dataset test lint bench check-shards accuracy clean distclean libusb
+.PHONY: help setup dataset test lint bench check-shards check-shards-data check-shards-corruptions accuracy clean distclean libusb
 
 help:
 	@echo "make dataset   set up .venv if missing, build the synthetic mini dataset end to end, verify it"
 	@echo "make test      set up .venv if missing, run the test suite"
 	@echo "make lint      ruff check"
-	@echo "make check-shards  train RPANet and GammaNet on the mini dataset, evaluate against the baselines (minutes)"
+	@echo "make check-shards  build the check-shards preset and run every shard check, RPANet against the baselines and"
+	@echo "               PA / PNA on it (~7 min to build once, then the check; see the README for its cost)"
+	@echo "make check-shards-corruptions  the same check on the clean preset build and on four consistently corrupted"
+	@echo "               copies; prints the verdict table of the README"
 	@echo "make accuracy  build 20 m/s rolling-shutter synthetic drives (default body motion, rigid body) with shutter auto / global, print the"
 	@echo "               table of both builds against the exact truth (rp2build accuracy; ~2-3 min)"
 	@echo "make bench     time the build of full-resolution synthetic segments against the codec floor"
@@ -58,9 +63,20 @@ dataset: $(MINI_INPUT)/_DONE.json
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# Train the bundled networks on the mini dataset and evaluate them with the zero and geometry baselines.
-check-shards: dataset
-	$(BIN)/rp2build check-shards --data $(MINI_OUT)
+# The check preset is written and built once (synth keeps complete segments; run redoes only what changed).
+$(CHECK)/waymo_v2/_DONE.json: $(STAMP) $(wildcard rp2build/synthetic/*.py)
+	rm -rf $(CHECK)/waymo_v2
+	$(BIN)/rp2build synth --preset check --out $(CHECK)/waymo_v2
+	@echo '{}' > $@
+
+check-shards-data: $(CHECK)/waymo_v2/_DONE.json
+	$(BIN)/rp2build run --config check_shards --input $(CHECK)/waymo_v2 --out $(CHECK)/dataset
+
+check-shards: check-shards-data
+	$(BIN)/rp2build check-shards --config check_shards --data $(CHECK)/dataset --out-dir $(CHECK)/report
+
+check-shards-corruptions: check-shards-data
+	PYTHONPATH=. $(BIN)/python tests/train/check_preset.py --data $(CHECK)/dataset --work $(CHECK)/corruptions
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

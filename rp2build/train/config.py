@@ -126,6 +126,8 @@ class CheckShardsConfig:
     train_split: str = _f("train", "manifest to train on")
     val_split: str = _f("val", "manifest to evaluate on (held-out segments)")
     margins: bool = _f(True, "train the networks and check RPANet against every baseline (height bins, d<30)")
+    require_margins: bool = _f(False, "exit 1 also when RPANet does not beat every baseline (default: the exit "
+                                      "status is the shards' verdict; the margins are a reported finding)")
     limit_val: int = _f(0, "evaluate only the first N validation samples (0: all)")
     prior_cell_px: int = _f(32, "cell size of the image-free cell prior, stored pixels")
     bootstrap: int = _f(1000, "bootstrap resamples of the validation segments for the confidence intervals")

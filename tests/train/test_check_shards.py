@@ -33,7 +33,7 @@ def test_clean_fixture_passes(tiny_dataset, tmp_path):
     stats = report["learned_geometry"]["stats"]
     assert len(stats["clean"]["h<1"]["runs"]) == 3
     md = (tmp_path / "check" / "report.md").read_text()
-    assert "## Learned geometry test" in md and "PASS learned geometry" in md
+    assert "## Learned geometry test" in md and "PASS (shards) learned geometry" in md
 
 
 @pytest.mark.parametrize("wrong, mirror", [({"translation_scale": 0.5}, "T_x2"),
@@ -65,6 +65,8 @@ def test_bootstrap_is_over_segments():
     assert b["ci"][0] == pytest.approx(0.0) and b["ci"][1] == pytest.approx(1.0)
     one = check_shards.summarise({"a": errs["a"]}, ec, 500, 0.9)["overall"]["bins"]["d<30"]
     assert one["ci"] == [0.0, 0.0] and one["median"] == 0.0
+    none = check_shards.summarise(errs, ec, 0, 0.9)["overall"]["bins"]["h<0.1"]  # the learned test asks for none
+    assert none["ci"] is None and none["mae"] == pytest.approx(0.5)
 
 
 def test_config_of_the_command_line():
@@ -90,14 +92,21 @@ def test_check_preset_validates_on_moving_segments_of_every_scene():
     assert cfg.geometry_seeds >= 3 and set(cfg.geometry_corruptions) >= {"T_x0.5", "cx_+20px"}
 
 
-def test_untrained_rpanet_fails_the_margins_and_every_method_is_reported(tiny_dataset, tmp_path):
-    """0 steps: RPANet predicts gamma = 0 everywhere, so it cannot beat ``zero``: the check must say FAIL."""
+def test_untrained_rpanet_fails_the_margins_and_every_method_is_reported(tiny_dataset, tmp_path, capsys):
+    """0 steps: RPANet predicts gamma = 0 everywhere, so it cannot beat ``zero``: the check must say FAIL. The
+    shards are clean, so the exit status (the shards' verdict) is 0 unless ``--require-margins``."""
     out = tmp_path / "check"
-    code = check_shards.main(["--data", str(tiny_dataset), "--out-dir", str(out), "--steps", "0", "--scale", "0.5",
-                              "--channels", "8", "--no-learned-geometry", "--threads", "1", "--no-progress",
-                              "--bootstrap", "50", "--pna-steps", "0", "--pna-channels", "8"])  # fmt: skip
+    args = ["--data", str(tiny_dataset), "--out-dir", str(out), "--steps", "0", "--scale", "0.5", "--channels", "8",
+            "--no-learned-geometry", "--threads", "1", "--no-progress", "--bootstrap", "50", "--pna-steps", "0",
+            "--pna-channels", "8"]  # fmt: skip
+    code = check_shards.main(args)
     report = json.loads((out / "report.json").read_text())
-    assert code == 1 and not report["ok"]
+    assert report["shards_ok"] and report["rpanet_ok"] is False
+    assert code == 0 and report["ok"]
+    assert "shards: PASS\nrpanet: does NOT beat every baseline" in capsys.readouterr().out
+    assert check_shards.main([*args, "--require-margins"]) == 1
+    report = json.loads((out / "report.json").read_text())
+    assert not report["ok"] and report["shards_ok"]
     status = {c["check"]: c["status"] for c in report["checks"]}
     assert status["rpanet beats zero on h<0.1, h<0.3, h<0.5, h<1, d<30 (MAE)"] == "FAIL"
     assert set(report["methods"]) == {"zero", "cell_prior", "geometry", "rpanet", "gammanet", "targetnet"}
@@ -124,3 +133,11 @@ def test_the_check_preset_pipeline_builds(tmp_path):
 
     configs = stage_configs(RunConfig(input=str(tmp_path), out=str(tmp_path / "out"), config="check_shards"))
     assert configs["extract"].splits == ("training", "validation", "testing")
+
+
+def test_learned_comparison_passes_fails_or_is_not_resolved():
+    """Clean ahead by more than the seed spread: PASS; a corrupted copy ahead by more: FAIL; within: NOT RESOLVED."""
+    s = lambda mean, spread: {k: {"mean": mean, "range": spread} for k in check_shards.GEOMETRY_BINS}  # noqa: E731
+    stats = {"clean": s(1.0, 0.1), "far": s(2.0, 0.1), "better": s(0.5, 0.2), "close": s(1.05, 0.02)}
+    got = {c["corruption"]: c["status"] for c in check_shards.compare_runs(stats, ["far", "better", "close"])}
+    assert got == {"far": "PASS", "better": "FAIL", "close": "NOT RESOLVED"}

@@ -47,3 +47,36 @@ def test_corrupted_copy_is_rewritten_when_its_source_changes(tmp_path):
     os.utime(shard, ns=(shard.stat().st_atime_ns, shard.stat().st_mtime_ns + 10**9))
     corrupt.corrupted_copy(data, out, corrupt.CORRUPTIONS["cx_+20px"])
     assert (out / ".done").read_text() != before
+
+
+def test_focal_and_vertical_principal_point_corruptions_reproject_the_points(tiny_dataset):
+    """f x1.05 keeps every point's ray ((u - c) / f unchanged); c_v + 8 moves v by 8; per-point columns follow."""
+    shard = next((tiny_dataset / "samples").rglob("*.parquet"))
+    row = next(iter_sample_rows(shard))
+    K = np.asarray(row["intrinsics"], np.float64).reshape(3, 3)
+    rays = np.column_stack([(np.asarray(row["gt_u_px"], np.float64) - K[0, 2]) / K[0, 0],
+                            (np.asarray(row["gt_v_px"], np.float64) - K[1, 2]) / K[1, 1]])  # fmt: skip
+    wide = corrupt.corrupt_row(row, corrupt.CORRUPTIONS["focal_x1.05"])
+    K2 = np.asarray(wide["intrinsics"], np.float64).reshape(3, 3)
+    np.testing.assert_allclose(K2[[0, 1], [0, 1]], 1.05 * K[[0, 1], [0, 1]])
+    rays2 = np.column_stack([(np.asarray(wide["gt_u_px"], np.float64) - K2[0, 2]) / K2[0, 0],
+                             (np.asarray(wide["gt_v_px"], np.float64) - K2[1, 2]) / K2[1, 1]])  # fmt: skip
+    W, H = int(row["width"]), int(row["height"])
+    u1, v1 = K[0, 2] + 1.05 * (rays[:, 0] * K[0, 0]), K[1, 2] + 1.05 * (rays[:, 1] * K[1, 1])
+    kept = (u1 >= -0.5) & (u1 < W - 0.5) & (v1 >= -0.5) & (v1 < H - 0.5)
+    assert 0 < len(wide["gt_u_px"]) < len(row["gt_u_px"])  # points pushed out of the image are dropped
+    np.testing.assert_allclose(rays2, rays[kept], atol=1e-5)
+    down = corrupt.corrupt_row(row, corrupt.Corruption("cy_+8px", principal_shift_v_px=8.0))
+    assert np.asarray(down["intrinsics"])[5] == pytest.approx(K[1, 2] + 8.0)
+    kept = np.asarray(row["gt_v_px"]) + 8.0 < int(row["height"]) - 0.5
+    np.testing.assert_allclose(down["gt_v_px"], np.asarray(row["gt_v_px"])[kept] + 8.0)
+    for name in corrupt.PER_POINT_COLUMNS:
+        if row.get(name) is not None:
+            assert len(down[name]) == len(down["gt_v_px"]) == int(kept.sum()), name
+
+
+def test_corrupted_copy_of_named_splits_only(tiny_dataset, tmp_path):
+    out = corrupt.corrupted_copy(tiny_dataset, tmp_path / "copy", corrupt.CORRUPTIONS["T_x2"], splits=("val",))
+    assert sorted(p.name for p in (out / "splits").iterdir()) == ["val.jsonl"]
+    assert len(ParallaxDataset(out, "val", 0.5)) == 3
+    assert len(list((out / "samples").rglob("*.parquet"))) < len(list((tiny_dataset / "samples").rglob("*.parquet")))
