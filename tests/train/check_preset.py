@@ -1,7 +1,7 @@
 """check-shards on its preset: the clean build and consistently corrupted builds (the README's figures).
 
     PYTHONPATH=. python tests/train/check_preset.py --data data/check_out --work build/check_preset \
-        [--only clean "T x0.5" ...]
+        [--only clean "T x0.5" ...] [--no-learned]
 
 ``--data`` is a build of the check preset (``make check-shards`` makes it: ``rp2build synth --preset check``,
 ``rp2build run --config pipelines/check_shards.toml``). Runs ``rp2build check-shards --config check_shards`` on
@@ -79,7 +79,8 @@ def summary_line(name: str, code: int, report: dict, seconds: float) -> dict:
         "stored_geometry": next((c["status"] for c in checks if c["check"].startswith("stored gamma")), "-"),
         "verify_data": (f"{verify['status']} ({len(vd.get('failed', []))} of {len(vd.get('segments', {}))} "
                         "segments fail)") if verify else "-",  # fmt: skip
-        "learned": f"{sum(c['status'] == 'FAIL' for c in learned)} of {len(learned)} comparisons fail",
+        "learned": (f"{sum(c['status'] == 'FAIL' for c in learned)} of {len(learned)} comparisons fail"
+                    if learned else "not run"),
         "rpanet": {None: "-", True: "beats every baseline", False: "does not beat every baseline"}[
             report.get("rpanet_ok")],
     }
@@ -90,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", type=Path, required=True, help="a build of the check preset")
     parser.add_argument("--work", type=Path, required=True, help="folder of the copies and the reports")
     parser.add_argument("--only", nargs="*", default=None, help="builds to run: clean and/or corruption names")
+    parser.add_argument("--no-learned", action="store_true",
+                        help="corrupted builds without the learned geometry test (verify's data checks decide)")
     ns = parser.parse_args(argv)
     names = ns.only if ns.only is not None else ["clean", *CORRUPTIONS]
     unknown = [n for n in names if n != "clean" and n not in CORRUPTIONS]
@@ -105,15 +108,20 @@ def main(argv: list[str] | None = None) -> int:
             start = time.perf_counter()
             copy = corrupted_build(ns.data, ns.work / slug / "data", CORRUPTIONS[name])
             print(f"check_preset: {name}: corrupted copy in {time.perf_counter() - start:.0f} s", flush=True)
-            code, report, seconds = check(copy, ns.work / slug / "check", ["--no-margins"])
+            extra = ["--no-margins", *(["--no-learned-geometry"] if ns.no_learned else [])]
+            code, report, seconds = check(copy, ns.work / slug / "check", extra)
         rows.append(summary_line(name, code, report, seconds))
         print("check_preset: " + json.dumps(rows[-1]), flush=True)
-    (ns.work / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
-    print("\n| build | stored geometry | verify's data checks | learned geometry test | shards | exit | s |")
-    print("|---|---|---|---|---|---|---|")
+    summary = ns.work / "summary.json"  # earlier rows of other builds are kept (a run of --only some)
+    kept = [r for r in (json.loads(summary.read_text()) if summary.is_file() else [])
+            if r["build"] not in {x["build"] for x in rows}]  # fmt: skip
+    rows = sorted(kept + rows, key=lambda r: ["clean", *CORRUPTIONS].index(r["build"]))
+    summary.write_text(json.dumps(rows, indent=1) + "\n")
+    print("\n| build | stored geometry | verify's data checks | learned geometry test | shards | exit |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['build']} | {r['stored_geometry']} | {r['verify_data']} | {r['learned']} | {r['shards']} | "
-              f"{r['exit']} | {r['seconds']} |")
+              f"{r['exit']} |")
     wrong = [r["build"] for r in rows if (r["shards"] == "PASS") != (r["build"] == "clean")]
     if wrong:
         print(f"check_preset: the verdict is wrong for {', '.join(wrong)}", file=sys.stderr)
