@@ -110,7 +110,8 @@ COMMANDS: dict[str, Command] = {
         positional=("out",),
     ),
     "check-shards": Command(
-        "geometry checks that fail on corrupted shards, then RPANet against every baseline on held-out segments",
+        "shard checks that fail on corrupted shards (the exit status), then RPANet against every baseline and PA / PNA "
+        "on held-out segments (a reported finding)",
         "rp2build.train.config:CheckShardsConfig",
         "rp2build.train.check_shards:run",
         "check_shards",

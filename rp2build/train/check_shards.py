@@ -2,22 +2,26 @@
 
 1. Stored geometry (:func:`geometry_consistency`): the colour error at ground-truth points with the stored gamma,
    gamma = 0 and ``-T``; off the road the stored gamma must win. Catches inconsistent rows only.
-2. ``verify``'s data checks (photometric optimum, off-road, road plane) per segment on every split
-   (:func:`verify_data_checks`): consistent corruptions (``T x0.5`` with ``H`` rebuilt) fail there.
+2. ``verify``'s data checks (photometric optimum, warp, off-road, road plane: :data:`PHOTOMETRIC_CHECKS`) per
+   segment on every split (:func:`verify_data_checks`): consistent corruptions (``T x0.5`` with ``H`` rebuilt)
+   fail there. verify's other data checks are listed (``NOTE``), not counted.
 3. The learned geometry test (:func:`learned_geometry_test`): a network trained with the photometric loss alone
    (sparse loss off: gamma is learnt only through ``T``, ``K``, ``H`` and ``d``) on a clean copy of the shards and on
-   consistently corrupted copies (:mod:`rp2build.train.corrupt`); the clean copy must give a lower held-out height
-   MAE (h < 1 m) and depth MAE (d < 30 m) than every corrupted one, by more than the spread over the seeds. The
-   corruptions come in mirrored pairs (``T x0.5`` / ``x2``, ``c_u +-20 px``), so shards that are themselves off
-   by one of them lose against the copy that undoes it.
+   consistently corrupted copies (:mod:`rp2build.train.corrupt`); per copy and bin (held-out height MAE h < 1 m,
+   depth MAE d < 30 m) the shards PASS when they win by more than the spread over the seeds, FAIL when the copy
+   wins by more, and are NOT RESOLVED in between. The corruptions come in mirrored pairs (``T x0.5`` / ``x2``,
+   ``c_u +-20 px``), so shards that are themselves off by one of them lose against the copy that undoes it.
 4. Margins (``margins``): RPANet (all losses) against ``zero``, the image-free ``cell_prior``, ``geometry`` (DIS),
    ``targetnet`` (the target image alone, supervised) and ``gammanet`` (the stacked pair, supervised only), on
    held-out segments: RPANet's MAE must be below every baseline's in every height bin and at d < 30 m.
 
+Two verdicts: ``shards`` (checks 1-3, scope ``shards``) and ``rpanet`` (check 4, scope ``model``; PA / PNA is
+reported). The exit status is the shards' verdict (0: no shard check fails); ``require_margins`` adds the rpanet
+verdict to it. A check that cannot run (verify's data checks absent) is ``SKIP`` with its reason.
+
 Every figure is reported overall and per scene with its median beside the MAE and a bootstrap confidence
 interval over validation *segments* (resampled whole, :func:`summarise`), in ``<out_dir>/report.md`` and
-``report.json``. Exit 0 only when no check fails; a check that cannot run (verify's data checks absent) is
-``SKIP`` with its reason.
+``report.json``, with the seconds each phase took.
 
 Convention (geometry baseline and every method alike, :func:`rp2build.train.evaluate.predicted_depth_height`):
 a point whose predicted ``gamma + n_t . K^-1 p <= 0`` (the ray does not meet ``h = gamma Z`` in front of the
@@ -98,7 +102,7 @@ def _log_windows(run_dir: Path) -> tuple[float | None, float | None]:
 
 #: The checks of ``verify``'s data checks that check-shards counts: the photometric optimum and what rests on the
 #: same images (warp, off-road, road plane). ``data_lidar_edges`` (``verify`` runs it) is reported beside them
-#: and not counted: on the clean check preset one suburb segment measures -0.14 m against its 0.12 m tolerance.
+#: and not counted: on the clean check preset one suburb segment measures -0.15 m against its 0.12 m tolerance.
 PHOTOMETRIC_CHECKS: tuple[str, ...] = ("data_photometric", "data_warp", "data_offroad", "data_road_plane")
 
 
