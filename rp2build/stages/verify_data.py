@@ -18,15 +18,17 @@ split:
   (samples on the ``prior`` plane, the camera mounting rather than a fit, are not checkable here);
 - ``data_warp``: every sample's re-warp reduces its road error;
 - ``data_lidar_edges``: the LiDAR ground truth lies where the target image shows it. The depth edges of the
-  ground truth (neighbouring points within 2 px whose depths differ by a factor ``EDGE_DEPTH_RATIO``; the near
-  point stands on the occluding contour) must sit on intensity edges of ``I_t``. The points are re-projected
+  ground truth (neighbouring points within 2 px whose depths differ by a factor ``EDGE_DEPTH_RATIO``; the
+  occluding contour runs between the near point and its far neighbour, taken at their midpoint,
+  :data:`EDGE_AT`) must sit on intensity edges of ``I_t``. The points are re-projected
   with the camera moved by ``delta`` along its optical axis (``p' = K (X + delta e_z) / (Z + delta)``, the
   stored depths; a point at radius ``r`` px moves by about ``r delta / Z``), ``delta`` over
-  :data:`LIDAR_SHIFTS_M`; the mean gradient magnitude of ``I_t`` at the near points must peak within
+  :data:`LIDAR_SHIFTS_M`; the mean gradient magnitude of ``I_t`` at the contour points must peak within
   ``lidar_shift_tol_m`` of 0. Ground-truth poses taken at the wrong time (a pose-time offset: the car moves alike
   in both images, so T and H stay right, but every LiDAR point is seen from a camera ``v dt`` off) move the peak
-  by ``v dt``: measured +0.19 m for +20 ms at 10 m/s (-0.21 and -0.25 m for -20 ms), 0.006 and 0.028 m on
-  the two segments of the clean synthetic build (240 x 128). Only edges of static objects count: a 5 x 5 patch
+  by ``v dt``: measured +0.22 to +0.29 m for +20 ms at 10 m/s, at most 0.040 m (global shutter) and 0.092 m
+  (rolling) on the two segments of the clean synthetic test build (240 x 128), at most 0.047 m on the clean check
+  preset (960 x 512). Only edges of static objects count: a 5 x 5 patch
   ``EDGE_INSIDE_PX`` inside the near object (away from the far neighbour) must match the source where the stored
   depth and (R, T) put it better than at the same pixel; objects moving with the car, whose LiDAR points were
   captured at another time than the image (measured: 0.2 m off on the clean build), are left out. Only edges
@@ -110,8 +112,14 @@ EDGE_MIN_FLOW_PX = 2.0
 EDGE_INSIDE_PX = 4.0
 #: Fewest static depth-edge points the LiDAR edge check needs in a segment: the peak of fewer wanders by ~0.1 m
 #: (measured -0.13 m on 114 and -0.05 m on 128 edge points of clean 3-sample rolling / global-shutter builds; 0.01
-#: to 0.09 m on the 167 to 381 of the 7- and 8-sample segments of the clean test and mini builds).
+#: to 0.09 m on the 167 to 381 of the 7- and 8-sample segments of the clean test and mini builds; measured with
+#: the contour at the near point, before :data:`EDGE_AT`).
 EDGE_MIN_POINTS = 150
+#: Where the silhouette is taken to be: the "midpoint" of the near point and its far neighbour (the contour lies
+#: between them), or the "near" point itself. Measured on the clean check preset (960 x 512, LiDAR sparse in
+#: pixels; ``rp2build verify``): "near" worst -0.150 m on a suburb segment (past the 0.12 m tolerance), "midpoint"
+#: 0.047 m there.
+EDGE_AT = "midpoint"
 #: Gaussian blur of I_t before its gradient is taken (px).
 EDGE_BLUR_PX = 0.8
 #: The gradient-magnitude curve over the shifts must rise by this fraction of its peak, or it shows no edge.
@@ -413,15 +421,16 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
     ok &= (qu >= BORDER_PX) & (qu <= W - 1 - BORDER_PX) & (qv >= BORDER_PX) & (qv <= H - 1 - BORDER_PX)
     static = ok & (err_static < err_still) & ~moving[a]  # a moving box's edge is not where the camera puts it
     seg.edge_moving += int(a.size - static.sum())
-    a = a[static]
+    a, b = a[static], b[static]
     if a.size == 0:
         return
     gradient = np.hypot(cv2.Sobel(blur_t, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(blur_t, cv2.CV_32F, 0, 1, ksize=3))
     gradient /= 8.0  # grey levels per pixel
+    eu, ev = (u[a], v[a]) if EDGE_AT == "near" else (0.5 * (u[a] + u[b]), 0.5 * (v[a] + v[b]))
     scores = np.zeros((LIDAR_SHIFTS_M.size, a.size))
     for k, delta in enumerate(LIDAR_SHIFTS_M):
         f = z[a] / (z[a] + delta)
-        scores[k] = _sample(gradient, cx + (u[a] - cx) * f, cy + (v[a] - cy) * f)
+        scores[k] = _sample(gradient, cx + (eu - cx) * f, cy + (ev - cy) * f)
     seg.edge_scores += scores.sum(axis=1)
     seg.edge_points += int(a.size)
 

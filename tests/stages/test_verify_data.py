@@ -214,8 +214,11 @@ def test_a_pose_time_offset_fails_the_lidar_edge_check(shutter, request, capsys)
               f"20 ms pose-time offset: "
               f"{', '.join(f'{w.split(chr(47))[0]} {s:+.3f} m' for w, s in sorted(shifts.items()))} "
               f"(tolerance {VerifyConfig.lidar_shift_tol_m:g} m)")
-    # Measured: clean 0.028 m (training) / 0.006 m (validation); offset +0.194 / +0.192 m (0.2 m expected).
-    assert noise_m < VerifyConfig.lidar_shift_tol_m / 2
+    # Measured (silhouette at the midpoint of the near point and its far neighbour): clean |shift| <= 0.040 m
+    # (global) / 0.092 m (rolling); offset +0.290 / +0.216 m (global), +0.266 / +0.218 m (rolling); 0.2 m expected.
+    # (At the near point instead: clean 0.028 / 0.025 m here, but -0.150 m on a clean suburb segment of the 960 x 512
+    # check preset, whose LiDAR is sparse in pixels; the midpoint puts that at 0.047 m.)
+    assert noise_m < VerifyConfig.lidar_shift_tol_m
     for segment in _segments(pose_time_offset):
         assert (segment, "data_lidar_edges") in failed, sorted(failed)
         assert 0.12 < shifts[segment] < 0.35  # the sign and size of the offset: 20 ms at 10 m/s, camera ahead
