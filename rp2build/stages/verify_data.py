@@ -19,8 +19,8 @@ split:
 - ``data_warp``: every sample's re-warp reduces its road error;
 - ``data_lidar_edges``: the LiDAR ground truth lies where the target image shows it. The depth edges of the
   ground truth (neighbouring points within 2 px whose depths differ by a factor ``EDGE_DEPTH_RATIO``; the
-  occluding contour runs between the near point and its far neighbour, taken at their midpoint,
-  :data:`EDGE_AT`) must sit on intensity edges of ``I_t``. The points are re-projected
+  occluding contour runs between the near point and its far neighbour, taken at their midpoint) must sit on
+  intensity edges of ``I_t``. The points are re-projected
   with the camera moved by ``delta`` along its optical axis (``p' = K (X + delta e_z) / (Z + delta)``, the
   stored depths; a point at radius ``r`` px moves by about ``r delta / Z``), ``delta`` over
   :data:`LIDAR_SHIFTS_M`; the mean gradient magnitude of ``I_t`` at the contour points must peak within
@@ -113,13 +113,8 @@ EDGE_INSIDE_PX = 4.0
 #: Fewest static depth-edge points the LiDAR edge check needs in a segment: the peak of fewer wanders by ~0.1 m
 #: (measured -0.13 m on 114 and -0.05 m on 128 edge points of clean 3-sample rolling / global-shutter builds; 0.01
 #: to 0.09 m on the 167 to 381 of the 7- and 8-sample segments of the clean test and mini builds; measured with
-#: the contour at the near point, before :data:`EDGE_AT`).
+#: the contour at the near point, before it was taken at the midpoint).
 EDGE_MIN_POINTS = 150
-#: Where the silhouette is taken to be: the "midpoint" of the near point and its far neighbour (the contour lies
-#: between them), or the "near" point itself. Measured on the clean check preset (960 x 512, LiDAR sparse in
-#: pixels; ``rp2build verify``): "near" worst -0.150 m on a suburb segment (past the 0.12 m tolerance), "midpoint"
-#: 0.047 m there.
-EDGE_AT = "midpoint"
 #: Gaussian blur of I_t before its gradient is taken (px).
 EDGE_BLUR_PX = 0.8
 #: The gradient-magnitude curve over the shifts must rise by this fraction of its peak, or it shows no edge.
@@ -426,7 +421,10 @@ def _lidar_edges(row: dict[str, Any], g: PairGeometry, grey_t: np.ndarray, grey_
         return
     gradient = np.hypot(cv2.Sobel(blur_t, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(blur_t, cv2.CV_32F, 0, 1, ksize=3))
     gradient /= 8.0  # grey levels per pixel
-    eu, ev = (u[a], v[a]) if EDGE_AT == "near" else (0.5 * (u[a] + u[b]), 0.5 * (v[a] + v[b]))
+    # The contour lies between the near point and its far neighbour: taken at their midpoint. (At the near point
+    # itself, the clean check preset, 960 x 512 with the LiDAR sparse in pixels, read -0.150 m on a suburb segment,
+    # past the 0.12 m tolerance; at the midpoint 0.047 m, ``rp2build verify``.)
+    eu, ev = 0.5 * (u[a] + u[b]), 0.5 * (v[a] + v[b])
     scores = np.zeros((LIDAR_SHIFTS_M.size, a.size))
     for k, delta in enumerate(LIDAR_SHIFTS_M):
         f = z[a] / (z[a] + delta)
